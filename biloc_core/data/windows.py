@@ -1,0 +1,92 @@
+"""The one window definition of the project, used by training, evaluation and the node alike.
+
+A window ends at frame t and holds the frames nearest to stamp(t) - 4P, stamp(t) - 2P and stamp(t) (oldest first),
+with P the recording's nominal scan period ("three frames with a stride of two"). The pose of frame t, the newest,
+is the one predicted and scored (DiffLoc's centred [-2, 0, +2] indexing scores its last frame: the same window).
+
+- Frames are matched by TIME, so a dropped cloud does not silently stretch the window: a matched frame more than
+  P/2 away from its target stamp makes the window invalid (counted, not used).
+- Windows never cross bags (DiffLoc clamps over the concatenated dataset, so its windows do; not copied).
+- At the start of a bag, targets before the first frame are clamped to the bag's first frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from biloc_core.data.cache import FrameCache
+
+WINDOW_STRIDES = (4, 2, 0)  # in scan periods before the newest frame, oldest first
+
+
+def window_offsets(stamps_ns: np.ndarray, period_s: float, strides: Sequence[int] = WINDOW_STRIDES) -> tuple[np.ndarray, np.ndarray]:
+    """Windows over ONE recording.
+
+    Args:
+        stamps_ns: (N,) int64 increasing stamps of the recording's frames. period_s: nominal scan period P.
+    Returns:
+        idx (N, len(strides)) int64 local frame indices (oldest first, the last column is the frame itself) and
+        valid (N,) bool.
+    """
+    stamps = np.asarray(stamps_ns, np.int64)
+    n = stamps.shape[0]
+    p_ns = period_s * 1e9
+    idx = np.empty((n, len(strides)), np.int64)
+    valid = np.ones(n, bool)
+    for c, k in enumerate(strides):
+        target = stamps - k * p_ns
+        hi = np.clip(np.searchsorted(stamps, target), 0, n - 1)
+        lo = np.clip(hi - 1, 0, n - 1)
+        nearest = np.where(np.abs(stamps[lo] - target) <= np.abs(stamps[hi] - target), lo, hi)
+        before_start = target < stamps[0] - 0.5 * p_ns
+        nearest = np.where(before_start, 0, nearest)
+        off = np.abs(stamps[nearest] - target)
+        valid &= before_start | (off <= 0.5 * p_ns)
+        idx[:, c] = nearest
+    return idx, valid
+
+
+def window_indices(cache: FrameCache, bags: Sequence[int] | None = None) -> tuple[np.ndarray, int]:
+    """Valid windows of the cache's bags (default all) as (M, 3) GLOBAL frame indices, and the invalid count."""
+    out, invalid = [], 0
+    for b in range(len(cache.bags)) if bags is None else bags:
+        part = cache.bags[b]
+        idx, valid = window_offsets(part.stamps_ns, part.scan_period_s)
+        out.append(idx[valid] + cache.offsets[b])
+        invalid += int((~valid).sum())
+    return (np.concatenate(out) if out else np.zeros((0, 3), np.int64)), invalid
+
+
+class WindowDataset:
+    """A torch-style map dataset of windows.
+
+    Item ``i``: dict with
+        images (3, 5, H, W) float32 tensor, oldest first; masks (3, H, W) bool tensor;
+        t (3, 3) float64 tensor (metres, map frame) and q (3, 4) float64 tensor (w, x, y, z): base poses;
+        frames (3,) int64 global frame indices (so a batch can encode a frame shared by windows once);
+        bag int.
+    """
+
+    def __init__(self, cache: FrameCache, bags: Sequence[int] | None = None) -> None:
+        self.cache = cache
+        self.windows, self.n_invalid = window_indices(cache, bags)
+
+    def __len__(self) -> int:
+        return int(self.windows.shape[0])
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        import torch
+
+        frames = self.windows[i]
+        pairs = [self.cache.image(int(f)) for f in frames]
+        return {
+            "images": torch.from_numpy(np.stack([p[0] for p in pairs])),
+            "masks": torch.from_numpy(np.stack([p[1] for p in pairs])),
+            "t": torch.from_numpy(self.cache.t[frames]),
+            "q": torch.from_numpy(self.cache.q[frames]),
+            "frames": torch.from_numpy(frames.copy()),
+            "bag": int(self.cache.bag_index[frames[-1]]),
+        }

@@ -1,0 +1,1 @@
+"""rclpy layer of BiLoc-ROS: message <-> NumPy conversion and the localizer node."""

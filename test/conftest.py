@@ -1,0 +1,30 @@
+"""Shared fixtures: the real bags of ../shared/data/real and small bag builders."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _shared() -> Path:
+    env = os.environ.get("BILOC_SHARED")
+    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared", REPO / "shared"]:
+        if (cand / "data" / "real").is_dir():
+            return cand
+    raise RuntimeError("shared/data/real not found beside the repository (set BILOC_SHARED)")
+
+
+SHARED = _shared()
+REAL = SHARED / "data" / "real"
+VLP32C = REAL / "vlp32c_garage"
+OUSTER = {name: REAL / "ouster_os1_32" / name for name in ("os1_32_g", "os2_32_u0", "os0_32_u1")}
+REAL_BAGS = [VLP32C, *OUSTER.values()]
+
+
+@pytest.fixture(scope="session")
+def real_bags() -> list[Path]:
+    return REAL_BAGS
