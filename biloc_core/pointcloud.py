@@ -252,6 +252,16 @@ def _normalise_time(field: Field, values: np.ndarray, stamp_ns: int | None) -> n
     return (v - float(stamp_ns)) * 1e-9
 
 
+def _buffer(data: Any) -> np.ndarray | bytes:
+    """The message's bytes without a copy where the container exports a buffer (rclpy: array.array('B'))."""
+    if isinstance(data, np.ndarray):
+        return data
+    try:
+        return np.frombuffer(data, np.uint8)
+    except TypeError:
+        return bytes(data)
+
+
 def decode_message(msg: Any) -> Cloud:
     """Decode any object with PointCloud2 attributes (a rosbags dataclass or an rclpy message)."""
     try:
@@ -259,7 +269,7 @@ def decode_message(msg: Any) -> Cloud:
         stamp_ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
         return decode_pointcloud2(
             msg.fields,
-            msg.data if isinstance(msg.data, np.ndarray) else bytes(msg.data),
+            _buffer(msg.data),
             point_step=int(msg.point_step),
             row_step=int(msg.row_step),
             height=int(msg.height),

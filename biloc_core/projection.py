@@ -163,7 +163,7 @@ def pixel_coordinates(
         pix (N,) intp, depth (N,) float32 metres, (x, y, z) contiguous (N,) float32 copies, and keep (N,) bool
         (None when every point is kept; in ring mode points whose ring is not in the table are not kept).
     """
-    x, y, z = (np.ascontiguousarray(xyz[:, i]) for i in range(3))
+    x, y, z = (xyz[:, i].copy() for i in range(3))  # fresh, writable, unit-stride (torch needs both)
     depth = np.sqrt(x * x + y * y + z * z)
     depth += np.float32(1e-5)
     w, h = config.width, config.height
