@@ -21,6 +21,17 @@ examples:
 """
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    from pathlib import Path
+
+    try:
+        v = version("biloc_ros")
+    except PackageNotFoundError:
+        v = "unknown"
+    return f"biloc {v} (biloc_core at {Path(__file__).resolve().parents[1]})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="biloc",
@@ -28,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module_name, help_text in SUBCOMMANDS:
         module = importlib.import_module(f"biloc_core.cli.{module_name}")
