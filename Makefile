@@ -5,10 +5,12 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.biloc-installed
+NATIVE := $(VENV)/.biloc-native
+NATIVE_SRC := biloc_core/_projection.c
 
 .PHONY: venv test lint clean
 
-venv: $(STAMP)
+venv: $(NATIVE)
 
 $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,7 +19,12 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-test: $(STAMP)
+# C sources changed since the install: rebuild the extensions in place (the editable install imports them from here)
+$(NATIVE): $(STAMP) $(NATIVE_SRC)
+	$(PY) setup.py -q build_ext --inplace
+	touch $(NATIVE)
+
+test: $(NATIVE)
 	$(PY) -m pytest -q
 
 lint: $(STAMP)

@@ -28,6 +28,11 @@ from biloc_core.errors import ProjectionError
 from biloc_core.pointcloud import Cloud
 from biloc_core.sensors import get_sensor
 
+try:  # the C fast path, built by setup.py
+    from biloc_core import _projection as _native
+except ImportError:  # pragma: no cover - exercised where the extension is not built
+    _native = None
+
 CHANNELS = ("range", "x", "y", "z", "intensity")
 # DiffLoc's channel statistics (datasets/projection + dataset loaders), order [range, x, y, z, intensity]
 OXFORD_MEAN = (5.05, 0.14, -0.77, -0.51, 8.43)
@@ -167,10 +172,9 @@ def pixel_coordinates(
     depth = np.sqrt(x * x + y * y + z * z)
     depth += np.float32(1e-5)
     w, h = config.width, config.height
-    # u = floor((-atan2(y, x) + pi) / (2 pi) * W); truncation equals floor after the clip to [0, W - 1]
-    uf = _atan2(y, x)
-    uf *= np.float32(-w / (2 * np.pi))
-    uf += np.float32(w / 2)
+    # u = floor((pi - atan2(y, x)) * W / (2 pi)); truncation equals floor after the clip to [0, W - 1]
+    uf = np.float32(np.pi) - _atan2(y, x)
+    uf *= np.float32(w / (2 * np.pi))
     u = uf.astype(np.int32)
     np.clip(u, 0, w - 1, out=u)
     keep = None
@@ -187,9 +191,8 @@ def pixel_coordinates(
     else:
         up, down = np.radians(config.fov_up_deg), np.radians(config.fov_down_deg)
         # v = floor((1 - (pitch - down) / (up - down)) * H) = floor((up - pitch) / (up - down) * H)
-        vf = _asin(np.clip(z / depth, -1.0, 1.0))
-        vf *= np.float32(-h / (up - down))
-        vf += np.float32(up * h / (up - down))
+        vf = np.float32(up) - _asin(np.clip(z / depth, -1.0, 1.0))
+        vf *= np.float32(h / (up - down))
         v = vf.astype(np.int32)
         np.clip(v, 0, h - 1, out=v)
     v *= w
@@ -204,7 +207,8 @@ def project(
     config: ProjectionConfig,
     normalise: bool = True,
 ) -> RangeImage:
-    """Project one scan.
+    """Project one scan (through the C extension ``biloc_core._projection`` when it is built, else
+    :func:`project_reference`; both give the same image).
 
     Args:
         xyz: (N, 3) metres in the sensor frame (finite); intensity: (N,) or None (then 0);
@@ -212,6 +216,49 @@ def project(
     Returns:
         a :class:`RangeImage`; raw images hold 0 at empty pixels too.
     """
+    if _native is None:
+        return project_reference(xyz, intensity, ring, config, normalise)
+    xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ProjectionError(f"xyz must have shape (N, 3); found {xyz.shape}")
+    h, w = config.height, config.width
+    rows = None
+    if config.row_mode == "ring":
+        if ring is None:
+            raise ProjectionError("row_mode 'ring' needs a ring field; the cloud has none (use row_mode 'fov')")
+        rows = config.ring_rows
+    image = np.zeros((5, h, w), np.float32)
+    mask = np.zeros((h, w), np.uint8)
+    best = np.empty(h * w, np.int32)
+    dropped = _native.project(
+        xyz,
+        None if intensity is None else np.ascontiguousarray(intensity, np.float32),
+        None if ring is None or rows is None else np.ascontiguousarray(ring, np.int32),
+        rows,
+        h,
+        w,
+        float(np.radians(config.fov_up_deg)),
+        float(np.radians(config.fov_down_deg)),
+        np.asarray(config.mean, np.float32),
+        np.asarray(config.std, np.float32),
+        bool(normalise),
+        image,
+        mask,
+        best,
+    )
+    if normalise and intensity is None:  # the reference's intensity 0 before normalisation
+        image[4][mask.view(bool)] = -np.float32(config.mean[4]) / np.float32(config.std[4])
+    return RangeImage(image, mask.view(bool), xyz.shape[0], int(dropped))
+
+
+def project_reference(
+    xyz: np.ndarray,
+    intensity: np.ndarray | None,
+    ring: np.ndarray | None,
+    config: ProjectionConfig,
+    normalise: bool = True,
+) -> RangeImage:
+    """NumPy reference of :func:`project` (same arguments and result)."""
     xyz = np.asarray(xyz, dtype=np.float32)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ProjectionError(f"xyz must have shape (N, 3); found {xyz.shape}")
@@ -231,6 +278,8 @@ def project(
     win = np.flatnonzero(depth == best[pix])
     if keep is not None:
         win = win[pix[win] < h * w]
+    # on equal depth the FIRST point wins, as in the C kernel: write in reverse so the first write lands last
+    win = win[::-1]
     p = pix[win]
     mask[p] = True
     inten = None if intensity is None else np.asarray(intensity, np.float32)

@@ -124,3 +124,31 @@ def test_ring_mode_on_real_bags_one_ring_per_row_monotonic_in_elevation(bag) -> 
                             normalise=False)
         assert ri.mask.any(axis=1).sum() == 32
         assert ri.mask.sum() >= fov.mask.sum() * 0.95
+
+
+@pytest.mark.parametrize("mode", ["fov", "ring"])
+def test_c_kernel_equals_numpy_reference(mode: str) -> None:
+    from biloc_core import projection as P
+
+    assert P._native is not None, "the C projection extension is not built"
+    rng = np.random.default_rng(7)
+    n = 20000
+    ring = rng.integers(0, 34, n)  # two ring numbers beyond the table: dropped in ring mode
+    el = np.radians(np.where(ring < 32, (4 * np.minimum(ring, 31) - 92) / 3, 0.0)) + rng.normal(0, 0.002, n)
+    az = rng.uniform(-np.pi, np.pi, n)
+    r = rng.uniform(1, 80, n)
+    xyz = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1).astype(np.float32)
+    xyz[:10] = xyz[10:20]  # exact depth ties: the first point wins in both
+    inten = rng.uniform(0, 255, n).astype(np.float32)
+    cfg = ProjectionConfig.for_sensor("hdl32e", row_mode=mode)
+    for normalise in (True, False):
+        for i in (inten, None):
+            a = P.project(xyz, i, ring, cfg, normalise)
+            b = P.project_reference(xyz, i, ring, cfg, normalise)
+            assert a.n_dropped == b.n_dropped == (int((ring >= 32).sum()) if mode == "ring" else 0)
+            # the C kernel's atan2 is a 1e-7-accurate polynomial: only points within ~1e-7 rad of a column or row
+            # boundary may land one pixel off
+            assert (a.mask != b.mask).sum() <= 4
+            same = a.mask & b.mask
+            close = np.isclose(a.image[:, same], b.image[:, same], rtol=1e-6, atol=1e-6).all(axis=0)
+            assert close.mean() > 0.999
