@@ -38,8 +38,16 @@ DATATYPES: dict[int, tuple[str, int]] = {
     FLOAT32: ("f4", 4),
     FLOAT64: ("f8", 8),
 }
-DATATYPE_NAMES = {INT8: "INT8", UINT8: "UINT8", INT16: "INT16", UINT16: "UINT16", INT32: "INT32",
-                  UINT32: "UINT32", FLOAT32: "FLOAT32", FLOAT64: "FLOAT64"}
+DATATYPE_NAMES = {
+    INT8: "INT8",
+    UINT8: "UINT8",
+    INT16: "INT16",
+    UINT16: "UINT16",
+    INT32: "INT32",
+    UINT32: "UINT32",
+    FLOAT32: "FLOAT32",
+    FLOAT64: "FLOAT64",
+}
 
 INTENSITY_NAMES = ("intensity", "i")
 RING_NAMES = ("ring",)
@@ -193,8 +201,17 @@ def decode_pointcloud2(
     n_pts = int(height) * int(width)
     if n_pts == 0:
         empty = np.zeros(0, np.float32)
-        return Cloud(np.zeros((0, 3), np.float32), empty if f_int else None, np.zeros(0, np.int32) if f_ring else None,
-                     np.zeros(0) if f_time else None, np.zeros(0, np.int32), 0, int(height), int(width), field_names)
+        return Cloud(
+            np.zeros((0, 3), np.float32),
+            empty if f_int else None,
+            np.zeros(0, np.int32) if f_ring else None,
+            np.zeros(0) if f_time else None,
+            np.zeros(0, np.int32),
+            0,
+            int(height),
+            int(width),
+            field_names,
+        )
     rows = buf[: int(row_step) * int(height)].reshape(int(height), int(row_step))
     rows = rows[:, : int(width) * int(point_step)]
     if not rows.flags.c_contiguous:
@@ -299,26 +316,34 @@ def encode_xyzirt(
     ring: np.ndarray | None = None,
     time: np.ndarray | None = None,
 ) -> tuple[tuple[Field, ...], int, np.ndarray]:
-    """Pack points in the velodyne driver layout (x, y, z, intensity FLOAT32; ring UINT16; time FLOAT32).
+    """Pack points in the velodyne driver's layout, tightly packed: x, y, z, intensity FLOAT32, ring UINT16,
+    time FLOAT32 (22 bytes a point with every field). A field given as None is left out, never filled with zeros:
+    a cloud without rings must not claim ring 0.
 
     Args:
-        xyz: (N, 3) metres; intensity: (N,) (0 if None); ring: (N,) (0 if None);
-        time: (N,) seconds relative to the header stamp (0 if None).
+        xyz: (N, 3) metres; intensity: (N,) or None; ring: (N,) or None; time: (N,) seconds relative to the
+        header stamp, or None.
 
     Returns:
-        (fields, point_step, data) with data a uint8 array of N * 22 bytes.
+        (fields, point_step, data) with data a uint8 array of N * point_step bytes.
     """
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise PointCloudError(f"xyz must have shape (N, 3); found {xyz.shape}")
     n = xyz.shape[0]
-    dtype = structured_dtype(VELODYNE_FIELDS, VELODYNE_POINT_STEP, False)
-    out = np.zeros(n, dtype)
+    given = {"intensity": intensity, "ring": ring, "time": time}
+    fields, offset = [], 0
+    for f in VELODYNE_FIELDS:
+        if f.name in given and given[f.name] is None:
+            continue
+        fields.append(Field(f.name, offset, f.datatype))
+        offset += DATATYPES[f.datatype][1]
+    out = np.zeros(n, structured_dtype(fields, offset, False))
     out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    for name, arr in (("intensity", intensity), ("ring", ring), ("time", time)):
+    for name, arr in given.items():
         if arr is not None:
             arr = np.asarray(arr)
             if arr.shape != (n,):
                 raise PointCloudError(f"{name} must have shape ({n},); found {arr.shape}")
             out[name] = arr
-    return VELODYNE_FIELDS, VELODYNE_POINT_STEP, out.view(np.uint8).reshape(-1)
+    return tuple(fields), offset, out.view(np.uint8).reshape(-1)

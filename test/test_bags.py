@@ -20,8 +20,13 @@ def write_drive(path: Path, storage: str = "sqlite3") -> None:
     """Two clouds, odometry at 10 Hz, PoseStamped, TF and tf_static."""
     rng = np.random.default_rng(0)
     with BagWriter(path, storage=storage) as w:
-        w.write_tf_static(T0, [("base_link", "mount", np.array([0.5, 0, 1.5]), quat_from_euler(0, 0, 0)),
-                               ("mount", "velodyne", np.array([0, 0.1, 0.2]), quat_from_euler(0, 0, np.pi / 2))])
+        w.write_tf_static(
+            T0,
+            [
+                ("base_link", "mount", np.array([0.5, 0, 1.5]), quat_from_euler(0, 0, 0)),
+                ("mount", "velodyne", np.array([0, 0.1, 0.2]), quat_from_euler(0, 0, np.pi / 2)),
+            ],
+        )
         for k in range(11):
             stamp = T0 + k * S // 10
             t = np.array([5_735_480.25 + k, 620_014.5, -110.0])  # UTM-sized: float64 end to end
@@ -31,8 +36,15 @@ def write_drive(path: Path, storage: str = "sqlite3") -> None:
             w.write_tf(stamp, [("map", "base_link", t, q)])
         for k in (2, 7):
             xyz = rng.normal(size=(50, 3)).astype(np.float32)
-            w.write_cloud("/velodyne_points", T0 + k * S // 10 + S // 20, "velodyne", xyz, np.arange(50.0),
-                          np.arange(50) % 32, np.linspace(0, 0.1, 50))
+            w.write_cloud(
+                "/velodyne_points",
+                T0 + k * S // 10 + S // 20,
+                "velodyne",
+                xyz,
+                np.arange(50.0),
+                np.arange(50) % 32,
+                np.linspace(0, 0.1, 50),
+            )
 
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
@@ -41,9 +53,13 @@ def test_write_read_roundtrip(tmp_path: Path, storage: str) -> None:
     write_drive(bag, storage)
     with open_bag(bag) as r:
         tops = {t.name: (t.msgtype, t.count) for t in topics(r)}
-        assert tops == {"/ground_truth": ("nav_msgs/msg/Odometry", 11), "/pose": ("geometry_msgs/msg/PoseStamped", 11),
-                        "/tf": ("tf2_msgs/msg/TFMessage", 11), "/tf_static": ("tf2_msgs/msg/TFMessage", 1),
-                        "/velodyne_points": ("sensor_msgs/msg/PointCloud2", 2)}
+        assert tops == {
+            "/ground_truth": ("nav_msgs/msg/Odometry", 11),
+            "/pose": ("geometry_msgs/msg/PoseStamped", 11),
+            "/tf": ("tf2_msgs/msg/TFMessage", 11),
+            "/tf_static": ("tf2_msgs/msg/TFMessage", 1),
+            "/velodyne_points": ("sensor_msgs/msg/PointCloud2", 2),
+        }
         clouds = list(iter_clouds(r, "/velodyne_points"))
         assert [s for s, _, _ in clouds] == [T0 + 250_000_000, T0 + 750_000_000]
         assert clouds[0][2].ring.tolist() == (np.arange(50) % 32).tolist()
@@ -89,7 +105,9 @@ def test_missing_or_wrong_topic_lists_what_the_bag_has(tmp_path: Path) -> None:
     bag = tmp_path / "drive"
     write_drive(bag)
     with open_bag(bag) as r:
-        with pytest.raises(TopicError, match=r"'/points' not in bag; the bag has: /ground_truth \[nav_msgs/msg/Odometry\] x11"):
+        with pytest.raises(
+            TopicError, match=r"'/points' not in bag; the bag has: /ground_truth \[nav_msgs/msg/Odometry\] x11"
+        ):
             list(iter_clouds(r, "/points"))
         with pytest.raises(TopicError, match=r"'/ground_truth' has type nav_msgs/msg/Odometry; expected one of"):
             list(iter_clouds(r, "/ground_truth"))
@@ -116,14 +134,32 @@ def test_reads_ros1_bags(tmp_path: Path) -> None:
     with Writer(path) as w:
         conn = w.add_connection("/velodyne_points", "sensor_msgs/msg/PointCloud2", typestore=ts1)
         # NCLT converters' community layout: x y z i l
-        data = np.zeros(4, np.dtype({"names": ["x", "y", "z", "i", "l"], "formats": ["<f4"] * 4 + ["u1"],
-                                     "offsets": [0, 4, 8, 12, 16], "itemsize": 17}))
+        data = np.zeros(
+            4,
+            np.dtype(
+                {
+                    "names": ["x", "y", "z", "i", "l"],
+                    "formats": ["<f4"] * 4 + ["u1"],
+                    "offsets": [0, 4, 8, 12, 16],
+                    "itemsize": 17,
+                }
+            ),
+        )
         data["x"], data["y"], data["z"], data["i"], data["l"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], 7.0, 3
         msg = ts1.types["sensor_msgs/msg/PointCloud2"](
-            header=hdr(seq=0, stamp=tm(sec=5, nanosec=0), frame_id="velodyne"), height=1, width=4,
-            fields=[pf(name=n, offset=o, datatype=d, count=1) for n, o, d in
-                    [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("i", 12, 7), ("l", 16, 2)]],
-            is_bigendian=False, point_step=17, row_step=68, data=data.view(np.uint8), is_dense=True)
+            header=hdr(seq=0, stamp=tm(sec=5, nanosec=0), frame_id="velodyne"),
+            height=1,
+            width=4,
+            fields=[
+                pf(name=n, offset=o, datatype=d, count=1)
+                for n, o, d in [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("i", 12, 7), ("l", 16, 2)]
+            ],
+            is_bigendian=False,
+            point_step=17,
+            row_step=68,
+            data=data.view(np.uint8),
+            is_dense=True,
+        )
         w.write(conn, 5 * S, ts1.serialize_ros1(msg, "sensor_msgs/msg/PointCloud2"))
     assert ros2 is not ts1
     with open_bag(path) as r:

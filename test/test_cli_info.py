@@ -9,6 +9,7 @@ import pytest
 from biloc_core.bags.writer import BagWriter
 from biloc_core.cli import main
 from biloc_core.geometry import quat_from_euler
+
 from conftest import OUSTER, VLP32C
 
 
@@ -32,9 +33,12 @@ def test_info_on_the_real_velodyne_bag(capsys: pytest.CaptureFixture[str]) -> No
     assert r["duration_s"] == pytest.approx(0.376987098)
 
 
-@pytest.mark.parametrize("name,valid,nonfinite", [("os1_32_g", 27310, 5458), ("os2_32_u0", 28541, 4227),
-                                                   ("os0_32_u1", 21631, 11137)])
-def test_info_on_the_real_ouster_bags(capsys: pytest.CaptureFixture[str], name: str, valid: int, nonfinite: int) -> None:
+@pytest.mark.parametrize(
+    "name,valid,nonfinite", [("os1_32_g", 27310, 5458), ("os2_32_u0", 28541, 4227), ("os0_32_u1", 21631, 11137)]
+)
+def test_info_on_the_real_ouster_bags(
+    capsys: pytest.CaptureFixture[str], name: str, valid: int, nonfinite: int
+) -> None:
     r = info_json(capsys, str(OUSTER[name]), "--sensor", name)
     c = r["clouds"]["/ouster/points"]
     assert c["points_per_scan"] == {"min": valid, "median": float(valid), "max": valid}
@@ -48,14 +52,17 @@ def test_info_text_and_pose_topics(tmp_path: Path, capsys: pytest.CaptureFixture
     with BagWriter(bag) as w:
         w.write_tf_static(0, [("base_link", "velodyne", np.zeros(3), quat_from_euler(0, 0, 0))])
         for k in range(101):
-            w.write_odometry("/ground_truth", 10**9 + k * 10**7, "map", "base_link", np.array([k, 0, 0.0]),
-                             quat_from_euler(0, 0, 0))
+            w.write_odometry(
+                "/ground_truth", 10**9 + k * 10**7, "map", "base_link", np.array([k, 0, 0.0]), quat_from_euler(0, 0, 0)
+            )
         w.write_cloud("/velodyne_points", 10**9, "velodyne", np.array([[1.0, 2, 3]], np.float32))
     r = info_json(capsys, str(bag))
     gt = r["poses"]["/ground_truth"]
     assert gt["rate_hz"] == pytest.approx(100.0) and gt["coverage_s"] == pytest.approx(1.0) and gt["poses"] == 101
     assert r["poses"]["/tf_static"]["transforms"] == {"base_link -> velodyne": 1}
-    assert r["clouds"]["/velodyne_points"]["projection"]["row_mode"] == "ring"
+    # a cloud without a ring field projects with the FOV formula
+    assert r["clouds"]["/velodyne_points"]["projection"]["row_mode"] == "fov"
+    assert r["clouds"]["/velodyne_points"]["rings"] == 0
     assert main(["info", str(bag)]) == 0
     text = capsys.readouterr().out
     assert "poses /ground_truth (map -> base_link): 101 at 100.00 Hz" in text

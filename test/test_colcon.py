@@ -14,10 +14,28 @@ from conftest import REPO
 
 def test_colcon_build_and_ros2_run_resolution(tmp_path: Path) -> None:
     build = subprocess.run(
-        [sys.executable, "-m", "colcon", "--log-base", str(tmp_path / "log"), "build", "--base-paths", str(REPO),
-         "--build-base", str(tmp_path / "build"), "--install-base", str(tmp_path / "install"),
-         "--packages-select", "biloc_ros", "--event-handlers", "console_direct-"],
-        cwd=tmp_path, capture_output=True, text=True, timeout=900,
+        [
+            sys.executable,
+            "-m",
+            "colcon",
+            "--log-base",
+            str(tmp_path / "log"),
+            "build",
+            "--base-paths",
+            str(REPO),
+            "--build-base",
+            str(tmp_path / "build"),
+            "--install-base",
+            str(tmp_path / "install"),
+            "--packages-select",
+            "biloc_ros",
+            "--event-handlers",
+            "console_direct-",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=900,
     )
     assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-3000:]
     prefix_dir = tmp_path / "install" / "biloc_ros"

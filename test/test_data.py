@@ -17,8 +17,14 @@ T0 = 1_700_000_000 * S
 EXTRINSIC_T = np.array([0.3, 0.0, 1.8])
 
 
-def write_drive(path: Path, n_clouds: int = 20, drop: tuple[int, ...] = (), x0: float = 0.0,
-                pose_end_s: float | None = None, tf_static: bool = True) -> None:
+def write_drive(
+    path: Path,
+    n_clouds: int = 20,
+    drop: tuple[int, ...] = (),
+    x0: float = 0.0,
+    pose_end_s: float | None = None,
+    tf_static: bool = True,
+) -> None:
     """Clouds at 10 Hz (stamp = sweep start) of a ring of points, odometry at 50 Hz moving +1 m/s in x."""
     az = np.linspace(-np.pi, np.pi, 400, endpoint=False)
     ring = np.arange(400) % 32
@@ -30,13 +36,21 @@ def write_drive(path: Path, n_clouds: int = 20, drop: tuple[int, ...] = (), x0: 
             w.write_tf_static(T0, [("base_link", "velodyne", EXTRINSIC_T, quat_from_euler(0, 0, 0))])
         for k in range(int(end * 50) + 1):
             st = T0 + k * S // 50
-            w.write_odometry("/ground_truth", st, "map", "base_link", np.array([x0 + k / 50, 2.0, 0.0]),
-                             quat_from_euler(0, 0, 0))
+            w.write_odometry(
+                "/ground_truth", st, "map", "base_link", np.array([x0 + k / 50, 2.0, 0.0]), quat_from_euler(0, 0, 0)
+            )
         for k in range(n_clouds):
             if k in drop:
                 continue
-            w.write_cloud("/velodyne_points", T0 + k * S // 10, "velodyne", xyz.astype(np.float32),
-                          np.full(400, float(k)), ring, np.linspace(0, 0.1, 400))
+            w.write_cloud(
+                "/velodyne_points",
+                T0 + k * S // 10,
+                "velodyne",
+                xyz.astype(np.float32),
+                np.full(400, float(k)),
+                ring,
+                np.linspace(0, 0.1, 400),
+            )
 
 
 def test_cache_holds_images_poses_and_metadata(tmp_path: Path) -> None:

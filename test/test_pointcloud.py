@@ -16,11 +16,13 @@ from biloc_core.pointcloud import (
     decode_pointcloud2,
     encode_xyzirt,
 )
+
 from conftest import OUSTER, VLP32C
 
 
-def pack(columns: dict[str, tuple[int, np.ndarray]], point_step: int | None = None, big: bool = False,
-         pad_between: int = 0):
+def pack(
+    columns: dict[str, tuple[int, np.ndarray]], point_step: int | None = None, big: bool = False, pad_between: int = 0
+):
     """Build PointCloud2 bytes from name -> (datatype, values) with optional padding after each field."""
     order = ">" if big else "<"
     fields, offset = [], 0
@@ -29,8 +31,14 @@ def pack(columns: dict[str, tuple[int, np.ndarray]], point_step: int | None = No
         offset += DATATYPES[dt][1] + pad_between
     step = point_step or offset
     n = len(next(iter(columns.values()))[1])
-    dtype = np.dtype({"names": list(columns), "formats": [order + DATATYPES[dt][0] for dt, _ in columns.values()],
-                      "offsets": [f.offset for f in fields], "itemsize": step})
+    dtype = np.dtype(
+        {
+            "names": list(columns),
+            "formats": [order + DATATYPES[dt][0] for dt, _ in columns.values()],
+            "offsets": [f.offset for f in fields],
+            "itemsize": step,
+        }
+    )
     arr = np.zeros(n, dtype)
     for name, (_, vals) in columns.items():
         arr[name] = vals
@@ -41,8 +49,17 @@ def pack(columns: dict[str, tuple[int, np.ndarray]], point_step: int | None = No
 @pytest.mark.parametrize("big", [False, True])
 def test_every_datatype_and_endianness(dt: int, big: bool) -> None:
     vals = np.array([1, 2, 3, 100], dtype=np.float64)
-    fields, step, data = pack({"x": (dt, vals), "y": (dt, vals * 0 + 5), "z": (dt, vals * 0 + 7),
-                               "intensity": (dt, vals + 1), "ring": (dt, vals - 1)}, big=big, pad_between=1)
+    fields, step, data = pack(
+        {
+            "x": (dt, vals),
+            "y": (dt, vals * 0 + 5),
+            "z": (dt, vals * 0 + 7),
+            "intensity": (dt, vals + 1),
+            "ring": (dt, vals - 1),
+        },
+        big=big,
+        pad_between=1,
+    )
     c = decode_pointcloud2(fields, data, point_step=step, row_step=step * 4, height=1, width=4, is_bigendian=big)
     np.testing.assert_array_equal(c.xyz[:, 0], vals)
     np.testing.assert_array_equal(c.xyz[:, 1], 5)
@@ -64,8 +81,9 @@ def test_velodyne_layout_roundtrip_and_padding() -> None:
     assert c.time.min() < 0  # velodyne driver stamps the sweep end: negative relative times are valid
     # a point_step with trailing padding and a row_step with row padding
     step2 = 32
-    fields2, _, data2 = pack({"x": (FLOAT32, xyz[:, 0]), "y": (FLOAT32, xyz[:, 1]), "z": (FLOAT32, xyz[:, 2])},
-                             point_step=step2)
+    fields2, _, data2 = pack(
+        {"x": (FLOAT32, xyz[:, 0]), "y": (FLOAT32, xyz[:, 1]), "z": (FLOAT32, xyz[:, 2])}, point_step=step2
+    )
     rows = np.frombuffer(data2, np.uint8).reshape(10, 10 * step2)
     padded = np.concatenate([rows, np.full((10, 7), 0xAB, np.uint8)], axis=1).tobytes()
     c2 = decode_pointcloud2(fields2, padded, point_step=step2, row_step=10 * step2 + 7, height=10, width=10)
@@ -75,8 +93,14 @@ def test_velodyne_layout_roundtrip_and_padding() -> None:
 
 def test_organised_cloud_drops_nan_and_counts() -> None:
     x = np.array([1.0, np.nan, 3.0, 4.0, np.inf, 6.0], np.float32)
-    fields, step, data = pack({"x": (FLOAT32, x), "y": (FLOAT32, np.zeros(6)), "z": (FLOAT32, np.zeros(6)),
-                               "ring": (UINT16, [0, 0, 0, 1, 1, 1])})
+    fields, step, data = pack(
+        {
+            "x": (FLOAT32, x),
+            "y": (FLOAT32, np.zeros(6)),
+            "z": (FLOAT32, np.zeros(6)),
+            "ring": (UINT16, [0, 0, 0, 1, 1, 1]),
+        }
+    )
     c = decode_pointcloud2(fields, data, point_step=step, row_step=step * 3, height=2, width=3)
     assert c.n_nonfinite == 2 and len(c) == 4
     np.testing.assert_array_equal(c.xyz[:, 0], [1, 3, 4, 6])
@@ -85,8 +109,9 @@ def test_organised_cloud_drops_nan_and_counts() -> None:
 
 
 def test_aliases_intensity_i_and_l_is_not_a_ring() -> None:
-    fields, step, data = pack({"x": (FLOAT32, [1.0]), "y": (FLOAT32, [2.0]), "z": (FLOAT32, [3.0]),
-                               "i": (FLOAT32, [42.0]), "l": (INT8, [5])})
+    fields, step, data = pack(
+        {"x": (FLOAT32, [1.0]), "y": (FLOAT32, [2.0]), "z": (FLOAT32, [3.0]), "i": (FLOAT32, [42.0]), "l": (INT8, [5])}
+    )
     c = decode_pointcloud2(fields, data, point_step=step, row_step=step, height=1, width=1)
     assert c.intensity.tolist() == [42.0]
     assert c.ring is None  # NCLT's laser id is in firing order, not a ring
@@ -94,8 +119,14 @@ def test_aliases_intensity_i_and_l_is_not_a_ring() -> None:
 
 
 def test_float_ring_is_rounded() -> None:
-    fields, step, data = pack({"x": (FLOAT32, [1.0, 1.0]), "y": (FLOAT32, [0.0, 0.0]), "z": (FLOAT32, [0.0, 0.0]),
-                               "ring": (FLOAT32, [2.0, 30.9999])})
+    fields, step, data = pack(
+        {
+            "x": (FLOAT32, [1.0, 1.0]),
+            "y": (FLOAT32, [0.0, 0.0]),
+            "z": (FLOAT32, [0.0, 0.0]),
+            "ring": (FLOAT32, [2.0, 30.9999]),
+        }
+    )
     c = decode_pointcloud2(fields, data, point_step=step, row_step=step * 2, height=1, width=2)
     assert c.ring.tolist() == [2, 31]
 
@@ -153,3 +184,11 @@ def test_real_velodyne_and_ouster_bags_decode_as_their_readmes_state() -> None:
         assert frame == "os_sensor" and c.height == 32 and c.width == 1024
         # organised: ring equals the row for every kept point
         np.testing.assert_array_equal(c.ring, c.row)
+
+
+def test_absent_fields_are_left_out_not_zero_filled() -> None:
+    xyz = np.ones((3, 3), np.float32)
+    fields, step, data = encode_xyzirt(xyz, intensity=np.array([1.0, 2.0, 3.0]))
+    assert [f.name for f in fields] == ["x", "y", "z", "intensity"] and step == 16
+    c = decode_pointcloud2(fields, data, point_step=step, row_step=3 * step, height=1, width=3)
+    assert c.ring is None and c.time is None and c.intensity.tolist() == [1.0, 2.0, 3.0]

@@ -7,6 +7,7 @@ from biloc_core.bags.reader import default_cloud_topic, iter_clouds, open_bag
 from biloc_core.errors import ProjectionError
 from biloc_core.projection import ProjectionConfig, project, project_cloud
 from biloc_core.sensors import SENSORS, get_sensor, measure_ring_elevations
+
 from conftest import OUSTER, REAL_BAGS, VLP32C
 
 SENSOR_OF = {VLP32C: "vlp32c", **{bag: name for name, bag in OUSTER.items()}}
@@ -20,11 +21,15 @@ def point(az_deg: float, el_deg: float, r: float) -> list[float]:
 def test_hand_placed_points_land_in_expected_pixels_fov_mode() -> None:
     cfg = ProjectionConfig(height=32, width=512, fov_up_deg=10.0, fov_down_deg=-30.0)
     # column = floor((180 - az) / 360 * 512); row = floor((10 - el) / 40 * 32)
-    pts = np.array([point(0.3, 0.5, 10.0),     # col floor(179.7/360*512)=255, row floor(9.5*0.8)=7
-                    point(-90.2, -29.9, 5.0),  # col floor(270.2*512/360)=384, row floor(39.9*0.8)=31
-                    point(179.9, 9.9, 3.0),    # col 0, row 0
-                    point(45.0, 40.0, 2.0)],   # above the FOV: clamped to row 0, col floor(135/360*512)=192
-                   np.float32)
+    pts = np.array(
+        [
+            point(0.3, 0.5, 10.0),  # col floor(179.7/360*512)=255, row floor(9.5*0.8)=7
+            point(-90.2, -29.9, 5.0),  # col floor(270.2*512/360)=384, row floor(39.9*0.8)=31
+            point(179.9, 9.9, 3.0),  # col 0, row 0
+            point(45.0, 40.0, 2.0),
+        ],  # above the FOV: clamped to row 0, col floor(135/360*512)=192
+        np.float32,
+    )
     ri = project(pts, np.array([1.0, 2, 3, 4]), None, cfg, normalise=False)
     assert ri.mask.sum() == 4
     for (row, col), p, inten in zip([(7, 255), (31, 384), (0, 0), (0, 192)], pts, [1, 2, 3, 4], strict=True):
@@ -52,8 +57,9 @@ def test_normalisation_and_empty_pixels() -> None:
     ri = project(pts, np.array([25.0]), None, cfg)
     r, c = np.argwhere(ri.mask)[0]
     x, y, z = pts[0]
-    np.testing.assert_allclose(ri.image[:, r, c], [(9.0 + 1e-5 - 1) / 2, (x - 2) / 2, (y - 3) / 2, (z - 4) / 2, 2.0],
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        ri.image[:, r, c], [(9.0 + 1e-5 - 1) / 2, (x - 2) / 2, (y - 3) / 2, (z - 4) / 2, 2.0], rtol=1e-5, atol=1e-6
+    )
     assert np.count_nonzero(ri.image[:, ~ri.mask]) == 0
 
 
@@ -120,8 +126,9 @@ def test_ring_mode_on_real_bags_one_ring_per_row_monotonic_in_elevation(bag) -> 
         order = sorted(rows, key=lambda k: rows[k])  # top row first
         assert all(el[a] > el[b] for a, b in zip(order, order[1:], strict=False))
         # the FOV formula aliases rows on these sensors; rows by ring do not
-        fov = project_cloud(cloud, ProjectionConfig(fov_up_deg=cfg.fov_up_deg, fov_down_deg=cfg.fov_down_deg),
-                            normalise=False)
+        fov = project_cloud(
+            cloud, ProjectionConfig(fov_up_deg=cfg.fov_up_deg, fov_down_deg=cfg.fov_down_deg), normalise=False
+        )
         assert ri.mask.any(axis=1).sum() == 32
         assert ri.mask.sum() >= fov.mask.sum() * 0.95
 

@@ -97,8 +97,14 @@ def make_odometry(
 
 
 def make_pointcloud2(
-    stamp_ns: int, frame_id: str, fields: Any, point_step: int, data: np.ndarray, height: int = 1,
-    width: int | None = None, is_dense: bool = True,
+    stamp_ns: int,
+    frame_id: str,
+    fields: Any,
+    point_step: int,
+    data: np.ndarray,
+    height: int = 1,
+    width: int | None = None,
+    is_dense: bool = True,
 ) -> Any:
     """sensor_msgs/PointCloud2 from packed bytes (see :func:`biloc_core.pointcloud.encode_xyzirt`)."""
     types = typestore().types

@@ -93,9 +93,7 @@ def _track(stamps: list[int], ts: list[np.ndarray], qs: list[np.ndarray], frame:
     return PoseTrack(st[keep], t, q, frame, child)
 
 
-def read_pose_track(
-    reader: Any, topic: str, parent: str | None = None, child: str | None = None
-) -> PoseTrack:
+def read_pose_track(reader: Any, topic: str, parent: str | None = None, child: str | None = None) -> PoseTrack:
     """Read a pose topic of an open reader into a :class:`PoseTrack` (header stamps).
 
     Args:
@@ -147,7 +145,9 @@ def read_pose_track(
     return _track(stamps, ts, qs, frame, child_name)
 
 
-def read_static_transforms(reader: Any, topic: str = "/tf_static") -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
+def read_static_transforms(
+    reader: Any, topic: str = "/tf_static"
+) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
     """All (parent, child) -> (t, q) on /tf_static (empty if the bag has none)."""
     out: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
     if topic not in topics_of_type(reader, (TF_MESSAGE,)):
@@ -182,9 +182,7 @@ def lookup_transform(
                 if nxt == child:
                     return seen[nxt]
                 todo.append(nxt)
-    raise PoseError(
-        f"no static transform {parent} -> {child}; /tf_static has {sorted(static) or 'nothing'}"
-    )
+    raise PoseError(f"no static transform {parent} -> {child}; /tf_static has {sorted(static) or 'nothing'}")
 
 
 def default_pose_topic(reader: Any) -> str:

@@ -74,7 +74,8 @@ def connections_for(reader: Any, topic: str, msgtypes: Sequence[str]) -> list[An
     bad = [c.msgtype for c in conns if c.msgtype not in msgtypes]
     if bad:
         raise TopicError(
-            f"topic {topic!r} has type {bad[0]}; expected one of {list(msgtypes)}; the bag has: {describe_topics(reader)}"
+            f"topic {topic!r} has type {bad[0]}; expected one of {list(msgtypes)}; "
+            f"the bag has: {describe_topics(reader)}"
         )
     return conns
 

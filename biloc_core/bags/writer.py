@@ -44,7 +44,9 @@ class BagWriter:
         self._open = True
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
     def close(self) -> None:
@@ -78,7 +80,8 @@ class BagWriter:
         ring: np.ndarray | None = None,
         time: np.ndarray | None = None,
     ) -> None:
-        """A PointCloud2 in the velodyne driver's XYZIRT layout (time in seconds relative to ``stamp_ns``)."""
+        """A PointCloud2 in the velodyne driver's XYZIRT layout (time in seconds relative to ``stamp_ns``); fields given
+        as None are left out of the message."""
         fields, step, data = encode_xyzirt(xyz, intensity, ring, time)
         msg = m.make_pointcloud2(stamp_ns, frame_id, fields, step, data, is_dense=bool(np.isfinite(xyz).all()))
         self.write_raw(topic, m.POINTCLOUD2, stamp_ns, msg)

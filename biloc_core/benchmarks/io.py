@@ -33,8 +33,12 @@ def hdl32e_like_scan(n_az: int = 2170, seed: int = 0) -> tuple[np.ndarray, np.nd
     xyz = np.stack([r * np.cos(elg) * np.cos(azg), r * np.cos(elg) * np.sin(azg), r * np.sin(elg)], -1)
     ring = np.broadcast_to(np.arange(32), azg.shape)
     t = np.broadcast_to(np.linspace(0, 0.1, n_az, endpoint=False)[:, None], azg.shape)
-    return (xyz.reshape(-1, 3).astype(np.float32), rng.uniform(0, 255, r.size).astype(np.float32),
-            ring.reshape(-1).astype(np.uint16), t.reshape(-1).astype(np.float32))
+    return (
+        xyz.reshape(-1, 3).astype(np.float32),
+        rng.uniform(0, 255, r.size).astype(np.float32),
+        ring.reshape(-1).astype(np.uint16),
+        t.reshape(-1).astype(np.float32),
+    )
 
 
 def median_ms(fn: Callable[[], object], repeats: int) -> float:
@@ -71,8 +75,9 @@ def run(repeats: int = 200, cache_frames: int = 100) -> dict:
     cloud = dec()
     for mode in ("fov", "ring"):
         cfg = ProjectionConfig.for_sensor("hdl32e", row_mode=mode)
-        res[f"project_{mode}_ms"] = median_ms(lambda cfg=cfg: project(cloud.xyz, cloud.intensity, cloud.ring, cfg),
-                                              repeats)
+        res[f"project_{mode}_ms"] = median_ms(
+            lambda cfg=cfg: project(cloud.xyz, cloud.intensity, cloud.ring, cfg), repeats
+        )
 
     # naive NumPy reference of DiffLoc's projection (sort by depth, write all): the baseline the issue quotes
     def naive() -> object:
@@ -83,13 +88,15 @@ def run(repeats: int = 200, cache_frames: int = 100) -> dict:
         v = np.clip(np.floor((1 - (pitch - down) / (up - down)) * 32), 0, 31).astype(int)
         order = np.argsort(depth)[::-1]
         img = np.full((5, 32, 512), -1.0, np.float32)
-        img[:, v[order], u[order]] = np.concatenate([depth[order, None], cloud.xyz[order],
-                                                     cloud.intensity[order, None]], 1).T
+        img[:, v[order], u[order]] = np.concatenate(
+            [depth[order, None], cloud.xyz[order], cloud.intensity[order, None]], 1
+        ).T
         return img
 
     res["project_naive_numpy_ms"] = median_ms(naive, max(repeats // 4, 10))
 
     from biloc_core.sensors import SENSORS  # the real VLP-32C scans
+
     vlp = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "vlp32c_garage"
     if vlp.exists():
         with open_bag(vlp) as r:
@@ -104,8 +111,14 @@ def run(repeats: int = 200, cache_frames: int = 100) -> dict:
         with BagWriter(bag) as w:
             w.write_tf_static(0, [("base_link", "velodyne", np.array([0, 0, 1.8]), quat_from_euler(0, 0, 0))])
             for k in range(cache_frames * 5 + 6):
-                w.write_odometry("/ground_truth", 10**9 + k * 2 * 10**7, "map", "base_link",
-                                 np.array([k * 0.2, 0.0, 0.0]), quat_from_euler(0, 0, 0))
+                w.write_odometry(
+                    "/ground_truth",
+                    10**9 + k * 2 * 10**7,
+                    "map",
+                    "base_link",
+                    np.array([k * 0.2, 0.0, 0.0]),
+                    quat_from_euler(0, 0, 0),
+                )
             for k in range(cache_frames):
                 w.write_cloud("/velodyne_points", 10**9 + k * 10**8, "velodyne", xyz, inten, ring, t)
         size_mb = sum(p.stat().st_size for p in bag.iterdir()) / 2**20

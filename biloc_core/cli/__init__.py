@@ -12,6 +12,7 @@ from biloc_core.errors import BilocError
 # ``add_arguments(parser)`` and ``run(args) -> int``.
 SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("info", "info", "what a bag holds and how its clouds project"),
+    ("convert", "convert", "raw NCLT / Oxford downloads or community bags -> BiLoc ROS 2 bags"),
 ]
 
 EPILOG = """\

@@ -33,8 +33,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.add_argument("--sensor", default=None, help="sensor preset for the projection (see biloc_core.sensors)")
     p.add_argument("--cloud-topic", action="append", default=None, help="only these cloud topics (repeatable)")
-    p.add_argument("--row-mode", choices=("auto", "ring", "fov"), default="auto",
-                   help="rows by ring or by DiffLoc's FOV formula (auto: ring when the cloud has rings)")
+    p.add_argument(
+        "--row-mode",
+        choices=("auto", "ring", "fov"),
+        default="auto",
+        help="rows by ring or by DiffLoc's FOV formula (auto: ring when the cloud has rings)",
+    )
 
 
 def _projection(args: argparse.Namespace, has_ring: bool, measured: dict[int, float]) -> Any:
@@ -47,8 +51,9 @@ def _projection(args: argparse.Namespace, has_ring: bool, measured: dict[int, fl
         n = max(measured) + 1 if measured else 0
         el = [measured.get(r, -90.0 - r) for r in range(n)]  # unseen ring numbers sort to the bottom
         vals = list(measured.values())
-        return ProjectionConfig(fov_up_deg=max(vals) + 0.5, fov_down_deg=min(vals) - 0.5, row_mode="ring",
-                                ring_elevations_deg=tuple(el))
+        return ProjectionConfig(
+            fov_up_deg=max(vals) + 0.5, fov_down_deg=min(vals) - 0.5, row_mode="ring", ring_elevations_deg=tuple(el)
+        )
     return ProjectionConfig()
 
 
@@ -64,8 +69,15 @@ def _cloud_summary(reader: Any, topic: str, args: argparse.Namespace) -> dict[st
     sample: list[tuple[np.ndarray, np.ndarray]] = []
     has_ring = False
     for _, _, msg in _raw_clouds(reader, topic, 1):
-        fields = [{"name": f.name, "offset": int(f.offset), "datatype": DATATYPE_NAMES.get(int(f.datatype), "?"),
-                   "count": int(f.count)} for f in msg.fields]
+        fields = [
+            {
+                "name": f.name,
+                "offset": int(f.offset),
+                "datatype": DATATYPE_NAMES.get(int(f.datatype), "?"),
+                "count": int(f.count),
+            }
+            for f in msg.fields
+        ]
     measured: dict[int, float] = {}
     if not args.sensor:
         for i, (_, _, cloud) in enumerate(iter_clouds(reader, topic)):
@@ -97,11 +109,16 @@ def _cloud_summary(reader: Any, topic: str, args: argparse.Namespace) -> dict[st
         "nonfinite_points": int(nonfinite),
         "rings": len(rings),
         "ring_values": sorted(rings),
-        "valid_pixel_fraction": {"median": float(np.median(fractions)) if fractions else 0.0,
-                                 "min": float(min(fractions)) if fractions else 0.0},
-        "projection": {"row_mode": config.row_mode if config else None, "sensor": args.sensor,
-                       "fov_up_deg": config.fov_up_deg if config else None,
-                       "fov_down_deg": config.fov_down_deg if config else None},
+        "valid_pixel_fraction": {
+            "median": float(np.median(fractions)) if fractions else 0.0,
+            "min": float(min(fractions)) if fractions else 0.0,
+        },
+        "projection": {
+            "row_mode": config.row_mode if config else None,
+            "sensor": args.sensor,
+            "fov_up_deg": config.fov_up_deg if config else None,
+            "fov_down_deg": config.fov_down_deg if config else None,
+        },
     }
     if measured:
         out["ring_elevations_deg"] = {str(k): round(v, 3) for k, v in measured.items()}
@@ -134,8 +151,13 @@ def _pose_summary(reader: Any, topic: str, msgtype: str) -> dict[str, Any]:
                 pairs[key] = pairs.get(key, 0) + 1
         return {"type": msgtype, "transforms": pairs}
     track = read_pose_track(reader, topic)
-    out: dict[str, Any] = {"type": msgtype, "poses": len(track), "frame_id": track.frame_id,
-                           "child_frame_id": track.child_frame_id, "rate_hz": round(track.rate_hz, 3)}
+    out: dict[str, Any] = {
+        "type": msgtype,
+        "poses": len(track),
+        "frame_id": track.frame_id,
+        "child_frame_id": track.child_frame_id,
+        "rate_hz": round(track.rate_hz, 3),
+    }
     if len(track):
         out["start_s"] = track.stamps_ns[0] * 1e-9
         out["end_s"] = track.stamps_ns[-1] * 1e-9
@@ -149,7 +171,9 @@ def summarise(args: argparse.Namespace) -> dict[str, Any]:
 
     with open_bag(args.bag) as reader:
         tops = topics(reader)
-        clouds = [t.name for t in tops if t.msgtype == POINTCLOUD2 and (not args.cloud_topic or t.name in args.cloud_topic)]
+        clouds = [
+            t.name for t in tops if t.msgtype == POINTCLOUD2 and (not args.cloud_topic or t.name in args.cloud_topic)
+        ]
         result: dict[str, Any] = {
             "bag": str(args.bag),
             "duration_s": (reader.end_time - reader.start_time) * 1e-9 if tops else 0.0,
@@ -171,8 +195,10 @@ def _print_text(r: dict[str, Any]) -> None:
         pps = c["points_per_scan"]
         print(f"cloud {name} (frame {', '.join(c['frame_ids'])}): {c['scans']} scans")
         print("  fields: " + ", ".join(f"{f['name']}:{f['datatype']}@{f['offset']}" for f in c["fields"]))
-        print(f"  points per scan (finite): min {pps['min']}  median {pps['median']:.0f}  max {pps['max']}"
-              f"   non-finite dropped: {c['nonfinite_points']}")
+        print(
+            f"  points per scan (finite): min {pps['min']}  median {pps['median']:.0f}  max {pps['max']}"
+            f"   non-finite dropped: {c['nonfinite_points']}"
+        )
         print(f"  rings: {c['rings']}" + (f" ({c['ring_values'][0]}..{c['ring_values'][-1]})" if c["rings"] else ""))
         if "ring_elevations_deg" in c:
             el = c["ring_elevations_deg"]
@@ -180,14 +206,18 @@ def _print_text(r: dict[str, Any]) -> None:
         if "point_time_s" in c:
             print(f"  per-point time: {c['point_time_s']['min']:+.4f} .. {c['point_time_s']['max']:+.4f} s")
         pr = c["projection"]
-        print(f"  range image 32x512 ({pr['row_mode']} rows, fov {pr['fov_up_deg']:+.2f}/{pr['fov_down_deg']:+.2f}"
-              f" deg): valid pixels median {c['valid_pixel_fraction']['median']:.3f}")
+        print(
+            f"  range image 32x512 ({pr['row_mode']} rows, fov {pr['fov_up_deg']:+.2f}/{pr['fov_down_deg']:+.2f}"
+            f" deg): valid pixels median {c['valid_pixel_fraction']['median']:.3f}"
+        )
     for name, p in r["poses"].items():
         if "transforms" in p:
             print(f"tf {name}: " + ", ".join(f"{k} x{v}" for k, v in p["transforms"].items()))
         else:
-            print(f"poses {name} ({p['frame_id']} -> {p['child_frame_id']}): {p['poses']} at {p['rate_hz']:.2f} Hz"
-                  + (f", covering {p['coverage_s']:.3f} s" if "coverage_s" in p else ""))
+            print(
+                f"poses {name} ({p['frame_id']} -> {p['child_frame_id']}): {p['poses']} at {p['rate_hz']:.2f} Hz"
+                + (f", covering {p['coverage_s']:.3f} s" if "coverage_s" in p else "")
+            )
 
 
 def run(args: argparse.Namespace) -> int:

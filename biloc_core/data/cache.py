@@ -216,8 +216,11 @@ def _build_bag(bag: Path, out: Path, settings: CacheSettings, progress: Callable
         "shards": n_shards,
         "counts": counts,
         # per-bag translation moments (Chan et al. merge in pose_statistics): count, mean, M2
-        "pose_moments": {"n": len(stamps), "mean": t_arr.mean(0).tolist(),
-                         "m2": ((t_arr - t_arr.mean(0)) ** 2).sum(0).tolist()},
+        "pose_moments": {
+            "n": len(stamps),
+            "mean": t_arr.mean(0).tolist(),
+            "m2": ((t_arr - t_arr.mean(0)) ** 2).sum(0).tolist(),
+        },
     }
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
     if out.exists():
@@ -338,8 +341,9 @@ class FrameCache:
             meta = json.loads((d / "meta.json").read_text())
             if meta.get("version") != CACHE_VERSION:
                 raise CacheError(f"{d}: cache version {meta.get('version')}; expected {CACHE_VERSION}: rebuild it")
-            parts.append(CachedBag(d.name, d, meta, np.load(d / "stamps_ns.npy"), np.load(d / "t.npy"),
-                                   np.load(d / "q.npy")))
+            parts.append(
+                CachedBag(d.name, d, meta, np.load(d / "stamps_ns.npy"), np.load(d / "t.npy"), np.load(d / "q.npy"))
+            )
         return cls(parts)
 
     def locate(self, i: int) -> tuple[int, int]:
@@ -355,8 +359,11 @@ class FrameCache:
 
     def images(self, indices: Sequence[int] | np.ndarray) -> np.ndarray:
         """(len(indices), 5, H, W) float32."""
-        return np.stack([self.image(int(i))[0] for i in indices]) if len(indices) else np.zeros(
-            (0, 5, self.projection.height, self.projection.width), np.float32)
+        return (
+            np.stack([self.image(int(i))[0] for i in indices])
+            if len(indices)
+            else np.zeros((0, 5, self.projection.height, self.projection.width), np.float32)
+        )
 
     def pose_statistics(self, bag_names: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Translation mean (3,) and std (3,) in metres over the frames of the named bags (default: all)."""

@@ -22,7 +22,9 @@ from biloc_core.data.cache import FrameCache
 WINDOW_STRIDES = (4, 2, 0)  # in scan periods before the newest frame, oldest first
 
 
-def window_offsets(stamps_ns: np.ndarray, period_s: float, strides: Sequence[int] = WINDOW_STRIDES) -> tuple[np.ndarray, np.ndarray]:
+def window_offsets(
+    stamps_ns: np.ndarray, period_s: float, strides: Sequence[int] = WINDOW_STRIDES
+) -> tuple[np.ndarray, np.ndarray]:
     """Windows over ONE recording.
 
     Args:
