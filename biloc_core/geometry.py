@@ -84,29 +84,30 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def quat_from_matrix(m: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions with w >= 0 (Shepperd's method)."""
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions with w >= 0 (Shepperd's method, vectorised)."""
     m = as_f64(m)
     shape = m.shape[:-2]
-    m = m.reshape(-1, 3, 3)
-    out = np.empty((m.shape[0], 4))
-    tr = np.trace(m, axis1=1, axis2=2)
-    diag = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    r = m.reshape(-1, 3, 3)
+    tr = np.trace(r, axis1=1, axis2=2)
+    diag = np.stack([r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=1)
     choice = np.argmax(np.concatenate([tr[:, None], diag], axis=1), axis=1)
-    for i in range(m.shape[0]):
-        r = m[i]
-        c = choice[i]
-        if c == 0:
-            s = np.sqrt(max(tr[i] + 1.0, 0.0)) * 2
-            out[i] = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-        elif c == 1:
-            s = np.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0)) * 2
-            out[i] = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-        elif c == 2:
-            s = np.sqrt(max(1.0 + r[1, 1] - r[0, 0] - r[2, 2], 0.0)) * 2
-            out[i] = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-        else:
-            s = np.sqrt(max(1.0 + r[2, 2] - r[0, 0] - r[1, 1], 0.0)) * 2
-            out[i] = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    # the four candidate quaternions, each numerically safe where its pivot is largest
+    s0 = 2 * np.sqrt(np.maximum(1.0 + tr, 1e-300))
+    s1 = 2 * np.sqrt(np.maximum(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2], 1e-300))
+    s2 = 2 * np.sqrt(np.maximum(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2], 1e-300))
+    s3 = 2 * np.sqrt(np.maximum(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1], 1e-300))
+    d21, d02, d10 = r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]
+    a01, a02, a12 = r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1]
+    cands = np.stack(
+        [
+            np.stack([0.25 * s0, d21 / s0, d02 / s0, d10 / s0], axis=1),
+            np.stack([d21 / s1, 0.25 * s1, a01 / s1, a02 / s1], axis=1),
+            np.stack([d02 / s2, a01 / s2, 0.25 * s2, a12 / s2], axis=1),
+            np.stack([d10 / s3, a02 / s3, a12 / s3, 0.25 * s3], axis=1),
+        ],
+        axis=1,
+    )
+    out = cands[np.arange(r.shape[0]), choice]
     out = canonical_quat(out / np.linalg.norm(out, axis=1, keepdims=True))
     return out.reshape(shape + (4,))
 

@@ -24,6 +24,7 @@ def write_drive(
     x0: float = 0.0,
     pose_end_s: float | None = None,
     tf_static: bool = True,
+    pose_gap_s: tuple[float, float] | None = None,
 ) -> None:
     """Clouds at 10 Hz (stamp = sweep start) of a ring of points, odometry at 50 Hz moving +1 m/s in x."""
     az = np.linspace(-np.pi, np.pi, 400, endpoint=False)
@@ -35,6 +36,8 @@ def write_drive(
         if tf_static:
             w.write_tf_static(T0, [("base_link", "velodyne", EXTRINSIC_T, quat_from_euler(0, 0, 0))])
         for k in range(int(end * 50) + 1):
+            if pose_gap_s and pose_gap_s[0] < k / 50 < pose_gap_s[1]:
+                continue
             st = T0 + k * S // 50
             w.write_odometry(
                 "/ground_truth", st, "map", "base_link", np.array([x0 + k / 50, 2.0, 0.0]), quat_from_euler(0, 0, 0)
@@ -60,6 +63,7 @@ def test_cache_holds_images_poses_and_metadata(tmp_path: Path) -> None:
     key = bag_key(bag, CacheSettings())
     assert report.built == [key]
     assert report.counts[key]["clouds"] == 20 and report.counts[key]["outside_pose_range"] == 4
+    assert report.counts[key]["across_pose_gap"] == 0 and report.counts[key]["frames"] == 16
     cache = FrameCache.open(tmp_path / "cache")
     assert len(cache) == 16
     np.testing.assert_array_equal(cache.stamps_ns, T0 + np.arange(16) * S // 10)
@@ -75,6 +79,18 @@ def test_cache_holds_images_poses_and_metadata(tmp_path: Path) -> None:
     mean, std = cache.pose_statistics()
     np.testing.assert_allclose(mean, [np.arange(16).mean() / 10, 2.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(std, [np.arange(16).std() / 10, 0.0, 0.0], atol=1e-12)
+
+
+def test_clouds_across_a_pose_gap_are_dropped_and_counted(tmp_path: Path) -> None:
+    bag = tmp_path / "gap"
+    write_drive(bag, n_clouds=12, pose_gap_s=(0.3, 0.8))  # no pose strictly between 0.3 s and 0.8 s
+    counts = next(iter(build_cache([bag], tmp_path / "c", CacheSettings(max_gap_s=0.2)).counts.values()))
+    assert counts["across_pose_gap"] == 4 and counts["frames"] == 8  # the clouds at 0.4 .. 0.7 s
+    cache = FrameCache.open(tmp_path / "c")
+    np.testing.assert_array_equal((cache.stamps_ns - T0) // (S // 10), [0, 1, 2, 3, 8, 9, 10, 11])
+    # with a larger allowed gap they are interpolated across it
+    counts = next(iter(build_cache([bag], tmp_path / "c2", CacheSettings(max_gap_s=0.6)).counts.values()))
+    assert counts["across_pose_gap"] == 0 and counts["frames"] == 12
 
 
 def test_pose_statistics_merge_over_bags_equals_direct(tmp_path: Path) -> None:

@@ -136,7 +136,14 @@ def _build_bag(bag: Path, out: Path, settings: CacheSettings, progress: Callable
     tmp.mkdir(parents=True)
     dtype = np.dtype(settings.image_dtype)
     h, w = settings.projection.height, settings.projection.width
-    counts = {"clouds": 0, "frames": 0, "outside_pose_range": 0, "empty": 0, "nonfinite_points": 0}
+    counts = {
+        "clouds": 0,
+        "frames": 0,
+        "outside_pose_range": 0,
+        "across_pose_gap": 0,
+        "empty": 0,
+        "nonfinite_points": 0,
+    }
     stamps: list[int] = []
     ts: list[np.ndarray] = []
     qs: list[np.ndarray] = []
@@ -174,7 +181,8 @@ def _build_bag(bag: Path, out: Path, settings: CacheSettings, progress: Callable
                 ext = _extrinsic(reader, settings, frame_id)
             t, q, valid = track.interpolate(np.array([stamp]), settings.max_gap_s)
             if not valid[0]:
-                counts["outside_pose_range"] += 1
+                inside = track.stamps_ns[0] <= stamp <= track.stamps_ns[-1]
+                counts["across_pose_gap" if inside else "outside_pose_range"] += 1
                 continue
             if len(cloud) == 0:
                 counts["empty"] += 1
