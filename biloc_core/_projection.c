@@ -8,7 +8,10 @@
  *   the nearest point wins its pixel (on equal depth the first point in input order);
  *   channels [range, x, y, z, intensity], optionally (c - mean) / std, empty pixels 0, mask 1 where a point landed.
  *
- * One exported function, called with writable, C-contiguous buffers that the Python wrapper allocates and checks:
+ * gather_f32(src, n, point_step, offsets i32[K], out f32[N*K]): copy K native float32 fields of N records
+ * (PointCloud2 points) into a C-contiguous (N, K) array; NumPy's strided copy of 12-byte rows costs ~8 ns a point.
+ *
+ * project(), called with writable, C-contiguous buffers that the Python wrapper allocates and checks:
  *   project(xyz f32[N*3], intensity f32[N] or None, ring i32[N] or None, ring_rows i32[R] or None,
  *           H, W, up_rad, down_rad, mean f32[5], std f32[5], normalise, image f32[5*H*W] (zeroed),
  *           mask u8[H*W] (zeroed), best_index i32[H*W]) -> number of dropped points
@@ -162,7 +165,48 @@ static PyObject *py_project(PyObject *self, PyObject *args) {
     return PyLong_FromSsize_t(dropped);
 }
 
+static PyObject *py_gather_f32(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *o_src, *o_off, *o_out;
+    Py_ssize_t n, step;
+    if (!PyArg_ParseTuple(args, "OnnOO", &o_src, &n, &step, &o_off, &o_out)) return NULL;
+    Py_buffer v[3];
+    memset(v, 0, sizeof(v));
+    if (n < 0 || step <= 0) {
+        PyErr_SetString(PyExc_ValueError, "n must be >= 0 and point_step > 0");
+        return NULL;
+    }
+    if (get_buffer(o_src, &v[0], n * step, 0, "src") < 0 || get_buffer(o_off, &v[1], 0, 0, "offsets") < 0) {
+        release(v, 3);
+        return NULL;
+    }
+    const Py_ssize_t k = v[1].len / (Py_ssize_t)sizeof(int32_t);
+    const int32_t *off = (const int32_t *)v[1].buf;
+    for (Py_ssize_t j = 0; j < k; j++) {
+        if (off[j] < 0 || off[j] + 4 > step) {
+            release(v, 3);
+            PyErr_Format(PyExc_ValueError, "field offset %d does not fit a point of %zd bytes", off[j], step);
+            return NULL;
+        }
+    }
+    if (get_buffer(o_out, &v[2], n * k * (Py_ssize_t)sizeof(float), 1, "out") < 0) {
+        release(v, 3);
+        return NULL;
+    }
+    const uint8_t *src = (const uint8_t *)v[0].buf;
+    float *out = (float *)v[2].buf;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const uint8_t *rec = src + i * step;
+        for (Py_ssize_t j = 0; j < k; j++) memcpy(&out[i * k + j], rec + off[j], sizeof(float));
+    }
+    Py_END_ALLOW_THREADS
+    release(v, 3);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
+    {"gather_f32", py_gather_f32, METH_VARARGS, "Copy native float32 fields of packed records into an (N, K) array."},
     {"project", py_project, METH_VARARGS, "Project points into a range image (see biloc_core/_projection.c)."},
     {NULL, NULL, 0, NULL},
 };

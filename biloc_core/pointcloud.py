@@ -26,6 +26,11 @@ import numpy as np
 
 from biloc_core.errors import PointCloudError
 
+try:  # C fast path for gathering float32 fields, built by setup.py (biloc_core/_projection.c)
+    from biloc_core import _projection as _native
+except ImportError:  # pragma: no cover - exercised where the extension is not built
+    _native = None
+
 # sensor_msgs/PointField datatype constants -> (numpy kind code, size in bytes)
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 DATATYPES: dict[int, tuple[str, int]] = {
@@ -238,14 +243,16 @@ def decode_pointcloud2(
 
 
 def _xyz(pts: np.ndarray, raw: np.ndarray, by_name: dict[str, Field], big: bool) -> np.ndarray:
-    """(N, 3) float32 positions; a byte-slice fast path when x, y, z are adjacent native float32 (most drivers)."""
+    """(N, 3) float32 positions; fast paths when x, y, z are native float32 (most drivers)."""
     fx, fy, fz = by_name["x"], by_name["y"], by_name["z"]
-    if (
-        not big
-        and all(f.datatype == FLOAT32 and f.count == 1 for f in (fx, fy, fz))
-        and (fy.offset, fz.offset) == (fx.offset + 4, fx.offset + 8)
-    ):
-        return np.ascontiguousarray(raw[:, fx.offset : fx.offset + 12]).view(np.float32)
+    if not big and all(f.datatype == FLOAT32 and f.count == 1 for f in (fx, fy, fz)):
+        n, step = raw.shape
+        if _native is not None and raw.flags.c_contiguous:
+            out = np.empty((n, 3), np.float32)
+            _native.gather_f32(raw, n, step, np.array([fx.offset, fy.offset, fz.offset], np.int32), out)
+            return out
+        if (fy.offset, fz.offset) == (fx.offset + 4, fx.offset + 8):
+            return np.ascontiguousarray(raw[:, fx.offset : fx.offset + 12]).view(np.float32)
     return np.stack([_scalar(pts["x"]), _scalar(pts["y"]), _scalar(pts["z"])], axis=1).astype(np.float32)
 
 

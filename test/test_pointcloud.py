@@ -192,3 +192,22 @@ def test_absent_fields_are_left_out_not_zero_filled() -> None:
     assert [f.name for f in fields] == ["x", "y", "z", "intensity"] and step == 16
     c = decode_pointcloud2(fields, data, point_step=step, row_step=3 * step, height=1, width=3)
     assert c.ring is None and c.time is None and c.intensity.tolist() == [1.0, 2.0, 3.0]
+
+
+@pytest.mark.parametrize("native", [True, False], ids=["c-gather", "numpy"])
+def test_fast_xyz_paths_agree(monkeypatch: pytest.MonkeyPatch, native: bool) -> None:
+    import biloc_core.pointcloud as pc
+
+    assert pc._native is not None, "the C extension is not built"
+    if not native:
+        monkeypatch.setattr(pc, "_native", None)
+    rng = np.random.default_rng(5)
+    xyz = rng.normal(size=(333, 3)).astype(np.float32)
+    # x, y, z adjacent (velodyne) and scattered with padding (y before x)
+    for cols in (
+        {"x": (FLOAT32, xyz[:, 0]), "y": (FLOAT32, xyz[:, 1]), "z": (FLOAT32, xyz[:, 2])},
+        {"y": (FLOAT32, xyz[:, 1]), "x": (FLOAT32, xyz[:, 0]), "z": (FLOAT32, xyz[:, 2])},
+    ):
+        fields, step, data = pack(cols, pad_between=3 if cols and "y" == next(iter(cols)) else 0)
+        c = decode_pointcloud2(fields, data, point_step=step, row_step=step * 333, height=1, width=333)
+        np.testing.assert_array_equal(c.xyz, xyz)
