@@ -13,6 +13,7 @@ from biloc_core.errors import BilocError
 SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("info", "info", "what a bag holds and how its clouds project"),
     ("convert", "convert", "raw NCLT / Oxford downloads or community bags -> BiLoc ROS 2 bags"),
+    ("simulate", "simulate", "sim-town: a simulated HDL-32E district written as ROS 2 bags + splits.yaml"),
 ]
 
 EPILOG = """\

@@ -1,0 +1,97 @@
+"""The sim-town presets: ``tiny`` (tests), ``small`` (demo), ``standard`` (the benchmark).
+
+Sizing of ``standard`` (docs/simulation.md): the training issue has ~10 runs of <= 90 min on 2 CPU cores, so the
+benchmark holds ~2,500 training frames (4 drives of ~1.2 km) recorded every 4th sweep of the 10 Hz sensor (0.4 s
+apart: NCLT's frame spacing after its ~5 Hz sync and stride 2), full HDL-32E resolution, 4 test drives, and 2
+validation drives from another drive seed for model selection: 5,456 scans with world and drive seed 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from biloc_core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SimPreset:
+    """How much to generate.
+
+    Attributes:
+        name: registry key. n_train, n_test, n_validation: drives per split.
+        route_length_m: minimum street length walked by a train/test drive (the trajectory is ~30 m shorter);
+        validation_route_length_m: the same for validation drives.
+        sweep_stride: record every n-th sweep of the 10 Hz sensor (scan period = 0.1 s * stride).
+        firings_per_sweep: azimuth samples per turn (2170 = full HDL-32E; fewer = decimated).
+        gt_rate_hz: ground-truth rate. moving_vehicles: other cars driving during each drive.
+        description: one line for the help text.
+    """
+
+    name: str
+    n_train: int
+    n_test: int
+    n_validation: int
+    route_length_m: float
+    validation_route_length_m: float
+    sweep_stride: int
+    firings_per_sweep: int
+    gt_rate_hz: float
+    moving_vehicles: int
+    description: str
+
+    @property
+    def scan_period_s(self) -> float:
+        return 0.1 * self.sweep_stride
+
+
+SIM_PRESETS: dict[str, SimPreset] = {
+    p.name: p
+    for p in (
+        SimPreset(
+            name="tiny",
+            n_train=1,
+            n_test=1,
+            n_validation=1,
+            route_length_m=100.0,
+            validation_route_length_m=100.0,
+            sweep_stride=6,
+            firings_per_sweep=512,
+            gt_rate_hz=50.0,
+            moving_vehicles=10,
+            description="tests: 1 train, 1 test, 1 validation drive of ~100 m, decimated sensor (512 firings)",
+        ),
+        SimPreset(
+            name="small",
+            n_train=2,
+            n_test=2,
+            n_validation=1,
+            route_length_m=500.0,
+            validation_route_length_m=400.0,
+            sweep_stride=4,
+            firings_per_sweep=2170,
+            gt_rate_hz=50.0,
+            moving_vehicles=16,
+            description="demo: 2 train, 2 test, 1 validation drive of ~500 m, full HDL-32E",
+        ),
+        SimPreset(
+            name="standard",
+            n_train=4,
+            n_test=4,
+            n_validation=2,
+            route_length_m=1200.0,
+            validation_route_length_m=800.0,
+            sweep_stride=4,
+            firings_per_sweep=2170,
+            gt_rate_hz=50.0,
+            moving_vehicles=20,
+            description="benchmark: 4 train, 4 test, 2 validation drives of ~0.8-1.2 km, full HDL-32E, every 4th sweep",
+        ),
+    )
+}
+
+
+def get_sim_preset(name: str) -> SimPreset:
+    try:
+        return SIM_PRESETS[name]
+    except KeyError as err:
+        raise ConfigError(f"unknown sim-town preset {name!r}; known: {sorted(SIM_PRESETS)}") from err
