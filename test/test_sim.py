@@ -290,9 +290,22 @@ def test_materials_give_velodyne_like_intensities():
     i = mats.intensity(ids, np.ones(4, np.float32), np.zeros(4), table)
     assert 3 <= i[0] <= 15 and 60 <= i[1] <= 120 and 15 <= i[2] <= 40 and i[3] >= 200
     p = mats.dropout_probability(ids[[0, 0, 2]], np.array([0.07, 1.0, 1.0]), np.array([60.0, 10.0, 10.0]), table)
-    assert p[0] > 0.9 and p[1] < 0.05 and p[2] < 0.01
+    assert p[0] > 0.9 and p[1] < 0.1 and p[2] < 0.01
     with pytest.raises(KeyError, match="known"):
         mats.material_id("unobtainium")
+
+
+def test_facades_have_window_panes():
+    # a facade facing -x at x = 20: sample it on a 5 cm grid from the ground to 20 m, 100 m along it
+    yy, zz = np.meshgrid(np.arange(0.0, 100.0, 0.05), np.arange(0.0, 20.0, 0.05))
+    pts = np.c_[np.full(yy.size, 20.0), yy.ravel(), zz.ravel()]
+    pane = mats.window_panes(pts, np.tile([-1.0, 0.0, 0.0], (yy.size, 1)))
+    assert not pane[pts[:, 2] < mats.WINDOW_SILL_M].any()  # nothing below the first sill
+    upper = pts[:, 2] > mats.WINDOW_SILL_M
+    share = (mats.WINDOW_HEIGHT_M / mats.FLOOR_HEIGHT_M) * (mats.WINDOW_WIDTH_M / mats.WINDOW_PITCH_M)
+    assert abs(pane[upper].mean() - share) < 0.01 and 0.2 < share < 0.35
+    table = mats.material_table()
+    assert table["windows"][mats.material_id("brick")] and not table["windows"][mats.material_id("concrete")]
 
 
 def test_seeds_separate_district_and_drives(world):

@@ -87,7 +87,7 @@ def plan_drives(
         cond = DriveConditions(
             chrono=chrono,
             season=float(rng.uniform(0.0, 1.0)),
-            parked_fraction=float(rng.uniform(0.45, 0.9)),
+            parked_fraction=float(rng.uniform(0.6, 0.95)),
             seed=int(rng.integers(2**31)),
         )
         vehicles = moving_vehicles(

@@ -15,8 +15,9 @@
   default) give no return; farther ones (hood, trunk) return from the car's paint, fixed in the sensor frame, as
   raw Velodyne clouds do.
 - Returns: nearest surface within [min_range, max_range]; no hit (sky, beyond the district) = no return; range
-  noise N(0, sigma); dropouts and intensity from :mod:`biloc_core.sim.materials`; foliage lets rays through
-  with the season's probability (the ray continues to what is behind the leaves).
+  noise N(0, sigma); dropouts and intensity from :mod:`biloc_core.sim.materials` (window panes of facades are
+  glass); foliage lets rays through with the season's probability (the ray continues to what is behind the
+  leaves).
 """
 
 from __future__ import annotations
@@ -82,7 +83,9 @@ class LidarModel:
         laser_elevations_deg: elevation of each laser id, in firing order.
         sweep_period_s: one turn (0.1 s at 600 rpm).
         firings_per_sweep: firings per turn (2170 = the HDL-32E at 10 Hz).
-        max_range_m, min_range_m: returns outside are dropped. range_noise_m: sigma of the range noise.
+        max_range_m, min_range_m: returns outside are dropped (100 m: the HDL-32E's rating, reached by bright
+            targets only; :mod:`biloc_core.sim.materials` fades dark ones out well before). range_noise_m: sigma
+            of the range noise.
         laser_slot_s: time between two lasers of one firing.
         start_azimuth_rad: azimuth of the first firing (sensor frame, counter-clockwise from x).
     """
@@ -200,6 +203,7 @@ class SweepSimulator:
         self.ray_firing = self.visible // model.n_lasers
         self._car_paint = mats.material_id("car_paint")
         self._car_glass = mats.material_id("car_glass")
+        self._glass = mats.material_id("glass")
 
     def _ego_hits(self) -> tuple[np.ndarray, np.ndarray]:
         """Distance (F * L,) (inf: no hit) and unit normal (F * L, 3) in base_link of each ray's hit on the ego body."""
@@ -296,6 +300,11 @@ class SweepSimulator:
             gi = idx[ground]
             hit_xy = o[gi, :2] + d[gi, :2] * dist_h[ground, None]
             mat_h[ground] = self.ground.lookup(hit_xy)
+        facade = np.nonzero(self.table["windows"][mat_h] & (np.abs(normal[idx, 2]) < 0.3))[0]
+        if facade.size:
+            fi = idx[facade]
+            pane = mats.window_panes(o[fi] + d[fi] * dist_h[facade, None], normal[fi])
+            mat_h[facade[pane]] = self._glass
         cos_inc = np.abs(np.einsum("ij,ij->i", d[idx], normal[idx])).astype(np.float32)
         p_drop = mats.dropout_probability(mat_h, cos_inc, dist_h, self.table)
         r_meas = dist_h + rng.normal(0.0, self.model.range_noise_m, idx.size)

@@ -3,10 +3,11 @@
 :func:`build_world` lays out (all from one ``numpy`` generator seeded by the world seed):
 roads and the ground raster (:mod:`biloc_core.sim.roads`); raised sidewalks with kerbs; buildings along the
 streets (varied frontages, depths, setbacks and heights; boxes, L-shapes and podium towers; brick, plaster,
-concrete or glass); fences and walls in the gaps between them; street lamps; traffic signs with retro-reflective
-plates at junction approaches; street trees and a park with trees, hedges and benches; a parking lot; the
-roundabout's island; parked-car slots along the kerbs and in the lot; and construction sites that appear on
-later drives.
+concrete or glass, the first three with window panes resolved per hit by
+:func:`biloc_core.sim.materials.window_panes`); fences and walls in the gaps between them; street lamps; traffic
+signs with retro-reflective plates at junction approaches; street trees and a park with trees, hedges and benches;
+a parking lot; the roundabout's island; parked-car slots along the kerbs and in the lot; and construction sites
+that appear on later drives.
 
 :func:`build_scene` turns the world into the triangle soup of one drive: the static part plus the drive's
 parked cars (slots occupied, cars of varied sizes, jittered), tree crowns of the drive's season, and the
@@ -236,7 +237,7 @@ def build_world(seed: int) -> World:
     trees: list[list[float]] = []
     slots: list[list[float]] = []
     sites: list[ConstructionSite] = []
-    facade = [material_id(n) for n in ("brick", "plaster", "concrete", "glass")]
+    facade = [material_id(n) for n in ("brick", "plaster", "facade_concrete", "glass")]
     metal, wood, retro = material_id("metal"), material_id("wood"), material_id("retroreflector")
     degree = {i: net.degree(i) for i in range(len(net.nodes))}
     for e, (na, nb) in enumerate(net.edges.tolist()):
@@ -251,7 +252,7 @@ def build_world(seed: int) -> World:
                 if rng.random() < 0.03:
                     s += rng.uniform(4.0, 8.0)
                     continue
-                setback = float(rng.choice([0.3, 0.5, 1.0, 2.0, 4.0], p=[0.3, 0.25, 0.2, 0.15, 0.1]))
+                setback = float(rng.choice([0.3, 0.5, 1.0, 2.0], p=[0.4, 0.3, 0.2, 0.1]))
                 depth = float(rng.uniform(10.0, 26.0))
                 height = float(np.clip(np.exp(rng.normal(np.log(11.0), 0.55)), 4.0, 48.0))
                 fits = False
@@ -321,15 +322,15 @@ def build_world(seed: int) -> World:
                     mb.add_box(tuple(arm), (0.25, 1.8, 0.2), float(np.arctan2(t[1], t[0])), h - 0.2, metal)
                 s += rng.uniform(26.0, 38.0)
             # street trees
-            if rng.random() < 0.7:
-                s = rng.uniform(6.0, 14.0)
+            if rng.random() < 0.9:
+                s = rng.uniform(4.0, 10.0)
                 while s < length - 6.0:
                     q, t = _at(p, s_arr, s)
                     nvec = side * np.array([-t[1], t[0]])
                     pos = q + nvec * (ROAD_HALF_WIDTH + 0.9)
                     if ground.distance(pos[None])[0] > ROAD_HALF_WIDTH + 0.6:
                         # avenue trees: crowns overhang the road above the traffic
-                        cr = float(rng.uniform(2.2, 4.0))
+                        cr = float(rng.uniform(2.5, 4.5))
                         trees.append(
                             [
                                 pos[0],
@@ -340,9 +341,9 @@ def build_world(seed: int) -> World:
                                 cr * float(rng.uniform(0.7, 1.0)),
                             ]
                         )
-                    s += rng.uniform(7.0, 11.0)
+                    s += rng.uniform(6.0, 9.0)
             # parked-car slots in the parking lane
-            if rng.random() < 0.7:
+            if rng.random() < 0.85:
                 s = 18.0
                 while s < length - 18.0:
                     q, t = _at(p, s_arr, s)
@@ -473,7 +474,7 @@ def build_scene(world: World, cond: DriveConditions) -> Scene:
     for x, y, yaw in world.parking_slots.tolist():
         if rng.random() >= cond.parked_fraction:
             continue
-        van = rng.random() < 0.12
+        van = rng.random() < 0.2
         length = float(rng.uniform(5.0, 6.0) if van else rng.uniform(3.8, 4.9))
         width = float(rng.uniform(1.9, 2.1) if van else rng.uniform(1.7, 1.9))
         height = float(rng.uniform(2.0, 2.6) if van else rng.uniform(1.35, 1.6))
