@@ -1,14 +1,16 @@
 # BiLoc-ROS developer entry points.
-#   make test   - create .venv (Python 3.11, pinned deps), install the package, run pytest
-#   make lint   - ruff
+#   make test         - create .venv (Python 3.11, pinned deps), build the C extensions, run pytest
+#   make lint         - ruff
+#   make cross-tools  - Debian's aarch64 cross compiler and qemu-user for the kernels' aarch64 C tests (root; CI)
+#   make ctest[-aarch64] - the kernels' own C test program (native / aarch64 under qemu-user)
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.biloc-installed
 NATIVE := $(VENV)/.biloc-native
-NATIVE_SRC := biloc_core/_projection.c
+NATIVE_SRC := biloc_core/_projection.c $(wildcard biloc_core/kernels/*.c biloc_core/kernels/csrc/*.c biloc_core/kernels/csrc/*.h)
 
-.PHONY: venv test lint clean
+.PHONY: venv test lint clean ctest ctest-aarch64 cross-tools
 
 venv: $(NATIVE)
 
@@ -26,6 +28,17 @@ $(NATIVE): $(STAMP) $(NATIVE_SRC)
 
 test: $(NATIVE)
 	$(PY) -m pytest -q
+
+# C tests of the kernel core (native paths; aarch64 cross-build under qemu-user)
+ctest:
+	$(MAKE) -C biloc_core/kernels/csrc test
+
+ctest-aarch64:
+	$(MAKE) -C biloc_core/kernels/csrc test-aarch64
+
+cross-tools:
+	@if command -v aarch64-linux-gnu-gcc >/dev/null && command -v qemu-aarch64 >/dev/null; then :; else \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc-aarch64-linux-gnu qemu-user; fi
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check biloc_core biloc_ros test

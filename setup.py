@@ -8,6 +8,17 @@ from setuptools import Extension, find_packages, setup
 
 PACKAGE = "biloc_ros"
 
+# The packed 1-bit kernels: a plain C99 core (biloc_core/kernels/csrc) + a thin CPython binding. x86 SIMD paths carry
+# per-function target attributes and are picked at run time, so the default flags keep the module portable.
+_KERNEL_SOURCES = ["biloc_core/kernels/_bitkernels.c"] + sorted(glob("biloc_core/kernels/csrc/bk_*.c"))
+BITKERNELS = Extension(
+    "biloc_core.kernels._bitkernels",
+    sources=_KERNEL_SOURCES,
+    depends=sorted(glob("biloc_core/kernels/csrc/*.h")),
+    extra_compile_args=["-O3", "-std=c99", "-ffp-contract=off", "-fno-strict-aliasing"],
+    extra_link_args=["-pthread"],
+)
+
 # Single-pass range-image projection; biloc_core/projection.py holds its NumPy reference and falls back to it.
 PROJECTION = Extension(
     "biloc_core._projection", ["biloc_core/_projection.c"], extra_compile_args=["-O3", "-std=c99"], libraries=["m"]
@@ -17,14 +28,14 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["biloc_core", "biloc_core.*", "biloc_ros", "biloc_ros.*"]),
-    package_data={"biloc_core": ["py.typed"]},
+    package_data={"biloc_core": ["py.typed"], "biloc_core.kernels": ["csrc/*.c", "csrc/*.h", "csrc/Makefile"]},
+    ext_modules=[BITKERNELS, PROJECTION],
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
     ],
     python_requires=">=3.10",
-    ext_modules=[PROJECTION],
     zip_safe=False,
     maintainer="BiLoc-ROS developers",
     maintainer_email="biloc-ros@example.org",

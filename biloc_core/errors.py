@@ -45,3 +45,7 @@ class ModelFileError(BilocError):
 
 class DatasetError(BilocError):
     """A raw dataset (Oxford, NCLT) whose layout or records are not as documented."""
+
+
+class KernelError(BilocError, ValueError):
+    """A bit-kernel call with operands of the wrong shape or dtype, or a dispatch path this CPU or build cannot run."""

@@ -12,14 +12,28 @@ from biloc_core.errors import BilocError
 # ``add_arguments(parser)`` and ``run(args) -> int``.
 SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("info", "info", "what a bag holds and how its clouds project"),
-    ("convert", "convert", "raw NCLT / Oxford downloads or community bags -> BiLoc ROS 2 bags"),
     ("simulate", "simulate", "sim-town: a simulated HDL-32E district written as ROS 2 bags + splits.yaml"),
+    ("convert", "convert", "raw NCLT / Oxford downloads or community bags -> BiLoc ROS 2 bags"),
+    ("complexity", "complexity", "params, OPs and memory of every model preset (BiLoc Table 1 protocol)"),
+    ("train", "train", "train a teacher or student localizer from bags (a recipe in config/)"),
+    ("evaluate", "evaluate", "per-sequence errors, baselines, calibration, plots and predictions of a model"),
+    ("bench", "bench", "time the packed 1-bit kernels against torch fp32 / bf16 on a preset's binary layers"),
+    ("export", "export", "packed deploy model of a trained localizer (binary layers as bits for the C kernels)"),
 ]
 
 EPILOG = """\
 examples:
-  biloc info drive.bag                       # topics, clouds, rings, valid-pixel fraction
-  biloc info ros2_bag_dir --json --sensor vlp32c
+  biloc info drive.bag                                   # topics, clouds, rings, valid-pixel fraction
+  biloc info ouster_bag --sensor os1_32_g --json
+  biloc simulate --preset tiny --out data/tiny           # sim-town drives as ROS 2 bags + splits.yaml
+  biloc convert nclt --root /data/nclt --split train --split test --out data/nclt-bags
+  biloc train --config config/simtown.yaml --out runs/teacher
+  biloc evaluate --model runs/teacher --bags data/tiny/test_00 --out eval/teacher
+  biloc export --checkpoint runs/biloc --out biloc.deploy.safetensors # packed deploy model
+  biloc complexity --json                                # Table 1: params, OPs, memory per preset
+  biloc bench kernels                                    # packed 1-bit kernels vs torch on the biloc shapes
+
+Each subcommand has --help with its own examples.
 """
 
 

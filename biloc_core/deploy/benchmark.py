@@ -1,0 +1,125 @@
+"""Model latency (like BiLoc's Table 5) on one thread: real-valued fp32, student fake-quant, student deploy runtime.
+
+Bases: "paper" = one window (three frame encodings + ``steps`` DDIM steps, K = 1); "node" = one encoding per scan
+(the two older features are cached) + ``steps`` DDIM steps with K hypotheses in one batch. Latency is wall time per
+call (``time.perf_counter``), reported as p50 / p99 over ``repeats`` calls after one warm-up call, plus the p50 of
+the process CPU time per call (``cpu_p50_ms``: on a shared machine it moves less with the other processes' load).
+Every variant runs under ``torch.inference_mode()``, as inference does. Weights are random:
+the latency of these networks does not depend on their values.
+The library never prints: :func:`run_model_benchmark` returns a JSON-able dict for ``biloc bench model``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from biloc_core.deploy import binary_mac_share, to_deploy
+from biloc_core.models.localizer import Localizer
+from biloc_core.models.registry import build_model, get_config
+
+#: the paper's Table 5 figures (RTX 5090, ms): real-valued DiffLoc and the 1-bit model
+PAPER_TABLE5_MS = {"diffloc": 30.72, "binary": 14.83}
+
+
+def _latency(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
+    fn()
+    times, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    a = np.asarray(times)
+    return {
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "mean_ms": float(a.mean()),
+        "cpu_p50_ms": float(np.percentile(np.asarray(cpu), 50)),  # process CPU time: less sensitive to other load
+    }
+
+
+def _bases(model: Localizer, steps: int, k: int) -> dict[str, Callable[[], Any]]:
+    cfg_img = torch.zeros(3, 5, 32, 512)
+    gen = torch.Generator().manual_seed(0)
+
+    def paper() -> None:
+        feats = model.encode(cfg_img).reshape(1, 3, -1)
+        model.decode_window(feats, steps=steps, k=1, generator=gen)
+
+    cached = torch.zeros(1, 3, model.feature_dim)
+
+    def node() -> None:
+        f = model.encode(cfg_img[:1])
+        window = torch.cat([cached[:, :2], f.reshape(1, 1, -1)], dim=1)
+        model.decode_window(window, steps=steps, k=k, generator=gen)
+
+    return {"paper": paper, "node": node}
+
+
+def run_model_benchmark(
+    presets: list[str],
+    real_preset: str = "diffloc",
+    steps: int = 10,
+    k: int = 8,
+    repeats: int = 10,
+    unfused: bool = False,
+) -> dict[str, Any]:
+    """p50 / p99 latency of ``real_preset`` in fp32 and of each student preset as fake-quant and deploy runtime.
+
+    ``unfused=True`` adds the variant "deploy-unfused": the deploy runtime without
+    :func:`~biloc_core.deploy.fused.fuse_runtime` (kernels for every binary layer, real parts as the training
+    modules), timed in the same run for a side-by-side view of what the runtime fusion gains.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    rows: list[dict[str, Any]] = []
+    try:
+        with torch.inference_mode():  # as the node runs inference: no autograd bookkeeping, for every variant
+            torch.manual_seed(0)
+            real = build_model(get_config(real_preset)).eval()
+            for basis, fn in _bases(real, steps, k).items():
+                rows.append({"preset": real_preset, "variant": "fp32", "basis": basis, **_latency(fn, repeats)})
+            del real
+            for name in presets:
+                student = build_model(get_config(name)).eval()
+                deploy = to_deploy(student)
+                in_c, in_torch = binary_mac_share(deploy, _bases(deploy, 1, 1)["paper"])
+                variants: list[tuple[str, Localizer]] = [("fake-quant", student), ("deploy", deploy)]
+                if unfused:
+                    variants.append(("deploy-unfused", to_deploy(student, fuse=False)))
+                for variant, m in variants:
+                    for basis, fn in _bases(m, steps, k).items():
+                        row = {"preset": name, "variant": variant, "basis": basis, **_latency(fn, repeats)}
+                        if variant.startswith("deploy"):
+                            row["binary_macs_in_kernels_share"] = in_c / max(in_c + in_torch, 1)
+                        rows.append(row)
+    finally:
+        torch.set_num_threads(before)
+
+    def find(preset: str, variant: str, basis: str) -> float | None:
+        for r in rows:
+            if (r["preset"], r["variant"], r["basis"]) == (preset, variant, basis):
+                return r["p50_ms"]
+        return None
+
+    speedups = {}
+    for name in presets:
+        fq, dep = find(name, "fake-quant", "paper"), find(name, "deploy", "paper")
+        speedups[name] = {"deploy_vs_fake_quant_paper_basis": (fq / dep) if fq and dep else None}
+        unf = find(name, "deploy-unfused", "paper")
+        if unf is not None:
+            speedups[name]["deploy_vs_unfused_paper_basis"] = (unf / dep) if dep else None
+    return {
+        "steps": steps,
+        "hypotheses_node": k,
+        "repeats": repeats,
+        "threads": 1,
+        "paper_table5_ms": PAPER_TABLE5_MS,
+        "rows": rows,
+        "speedups": speedups,
+    }

@@ -1,0 +1,116 @@
+"""Gaussian diffusion over poses: DiffLoc's schedule, the forward process and DDIM sampling.
+
+Schedule (DiffLoc / PoseDiffusion "custom"): T = 100 steps, betas = linspace(1e-4, 0.1, T) in float64,
+alpha_bar_t = prod_{s <= t} (1 - beta_s). The network predicts the noise eps of
+
+    x_t = sqrt(alpha_bar_t) x_0 + sqrt(1 - alpha_bar_t) eps,        eps ~ N(0, I).
+
+DDIM (eta = 0) visits the timesteps int(linspace(-1, T - 1, S + 1)) from the top (S = 10: 99, 89, ..., 9) and at
+every step forms x0_hat = (x_t - sqrt(1 - a_t) eps_hat) / sqrt(a_t); it moves to the next timestep with
+x_next = sqrt(a_next) x0_hat + sqrt(1 - a_next) eps_hat and, at the last step, returns that step's x0_hat. DiffLoc's
+loop instead returns the previous step's x0_hat at its last step, which wastes one network call; here all S calls
+count. The K hypotheses of a window are sampled as one batch of B * K.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from biloc_core.errors import ConfigError
+
+#: eps_hat = fn(x_t (M, N, 6), t (M,) int64) -> (M, N, 6)
+NoiseFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """Diffusion settings: training steps T, the linear beta range, and the DDIM / hypothesis defaults."""
+
+    timesteps: int = 100
+    beta_start: float = 1e-4
+    beta_end: float = 0.1
+    ddim_steps: int = 10
+    hypotheses: int = 1
+
+    def __post_init__(self) -> None:
+        if self.timesteps < 1:
+            raise ConfigError(f"diffusion timesteps must be >= 1, got {self.timesteps}")
+        if not 0.0 < self.beta_start <= self.beta_end < 1.0:
+            raise ConfigError(f"betas must satisfy 0 < start <= end < 1, got {self.beta_start}, {self.beta_end}")
+        if not 1 <= self.ddim_steps <= self.timesteps:
+            raise ConfigError(f"ddim_steps must be in [1, {self.timesteps}], got {self.ddim_steps}")
+        if self.hypotheses < 1:
+            raise ConfigError(f"hypotheses must be >= 1, got {self.hypotheses}")
+
+    def to_dict(self) -> dict:
+        return {
+            "timesteps": self.timesteps,
+            "beta_start": self.beta_start,
+            "beta_end": self.beta_end,
+            "ddim_steps": self.ddim_steps,
+            "hypotheses": self.hypotheses,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DiffusionConfig:
+        return cls(**d)
+
+
+def ddim_timesteps(timesteps: int, steps: int) -> list[int]:
+    """The S timesteps DDIM visits, highest first, as DiffLoc spaces them (T=100, S=10 -> 99, 89, ..., 9)."""
+    if not 1 <= steps <= timesteps:
+        raise ConfigError(f"DDIM steps must be in [1, {timesteps}], got {steps}")
+    times = torch.linspace(-1, timesteps - 1, steps + 1).int().tolist()
+    return list(reversed(times[1:]))
+
+
+class DiffusionSchedule(torch.nn.Module):
+    """Buffers of the schedule (float32 copies of float64 values) and the forward / reverse processes."""
+
+    def __init__(self, timesteps: int = 100, beta_start: float = 1e-4, beta_end: float = 0.1) -> None:
+        super().__init__()
+        DiffusionConfig(timesteps=timesteps, beta_start=beta_start, beta_end=beta_end)  # validates
+        self.timesteps = timesteps
+        betas = torch.linspace(beta_start, beta_end, timesteps, dtype=torch.float64)
+        alpha_bar = torch.cumprod(1.0 - betas, dim=0)
+        self.register_buffer("betas", betas.float(), persistent=False)
+        self.register_buffer("alpha_bar", alpha_bar.float(), persistent=False)
+        self.register_buffer("sqrt_alpha_bar", alpha_bar.sqrt().float(), persistent=False)
+        self.register_buffer("sqrt_one_minus_alpha_bar", (1.0 - alpha_bar).sqrt().float(), persistent=False)
+
+    def _coef(self, table: torch.Tensor, t: torch.Tensor, ndim: int) -> torch.Tensor:
+        return table[t].reshape(t.shape[0], *([1] * (ndim - 1)))
+
+    def q_sample(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Forward process: x_t for x0 (M, ...) at timesteps t (M,) int64 with the given noise (like x0)."""
+        return (
+            self._coef(self.sqrt_alpha_bar, t, x0.ndim) * x0
+            + self._coef(self.sqrt_one_minus_alpha_bar, t, x0.ndim) * noise
+        )
+
+    def predict_x0(self, x_t: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        """x0_hat = (x_t - sqrt(1 - a_t) eps) / sqrt(a_t), t (M,) int64."""
+        return (x_t - self._coef(self.sqrt_one_minus_alpha_bar, t, x_t.ndim) * eps) / self._coef(
+            self.sqrt_alpha_bar, t, x_t.ndim
+        )
+
+    def ddim_sample(self, noise_fn: NoiseFn, x_init: torch.Tensor, steps: int) -> torch.Tensor:
+        """Deterministic DDIM (eta = 0) from x_init = x_T (M, N, 6); returns the final x0_hat (M, N, 6).
+
+        ``noise_fn`` is called exactly ``steps`` times; the last call's x0 estimate is the result.
+        """
+        times = ddim_timesteps(self.timesteps, steps)
+        x = x_init
+        x0 = x_init
+        m = x_init.shape[0]
+        for i, time in enumerate(times):
+            t = torch.full((m,), time, dtype=torch.long, device=x_init.device)
+            eps = noise_fn(x, t)
+            x0 = self.predict_x0(x, t, eps)
+            if i + 1 < len(times):
+                t_next = torch.full((m,), times[i + 1], dtype=torch.long, device=x_init.device)
+                x = self.q_sample(x0, t_next, eps)
+        return x0

@@ -1,0 +1,566 @@
+"""Evaluation: per-frame predictions of the newest frame of every window, errors, baselines, calibration, tables.
+
+Errors (DiffLoc/BiLoc): position |t_hat - t| in metres (3D), orientation 2 arccos|<q_hat, q>| in degrees. The paper
+reports K = 1 (one DDIM sample from one x_T); the K-hypothesis mean (mean translation, Markley quaternion mean) is
+a second row. Tables give the MEAN per test sequence and the average over sequences, plus medians.
+
+Seen / novel: a test frame is "seen" when some training frame lies within ``seen_radius_m`` (3D) with a heading
+(yaw) difference of at most ``seen_heading_deg``; otherwise "novel".
+
+Calibration with K > 1: the hypotheses' sample covariance Sigma (translation in m^2, rotation as rotation vectors
+about the hypothesis mean in rad^2, + a 1e-9 ridge) against the error e of the mean: NEES = e^T Sigma^-1 e
+(3 degrees of freedom: mean 3 when calibrated), the share inside the 1-sigma and 2-sigma ellipsoids (NEES <= 1, 4;
+chi-square(3) expects 0.199 and 0.739) and the horizontal 2-D ellipses of (x, y) (chi-square(2): 0.393, 0.865).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from biloc_core.errors import ConfigError
+from biloc_core.geometry import (
+    euler_from_quat,
+    quat_conj,
+    quat_log,
+    quat_mul,
+    quat_normalize,
+    rotation_error_deg,
+    translation_error_m,
+)
+
+#: chi-square CDF at 1 and 4 (1- and 2-sigma) for 3 and 2 degrees of freedom
+CHI2_3DOF = (0.198748, 0.738536)
+CHI2_2DOF = (1.0 - math.exp(-0.5), 1.0 - math.exp(-2.0))
+STAT_KEYS = ("mean_t_m", "mean_r_deg", "median_t_m", "median_r_deg")
+
+
+# --- per-frame predictions ------------------------------------------------------------------------------------
+
+
+@dataclass
+class Predictions:
+    """Per-frame results of one sequence (N scored frames, K hypotheses). Poses float64, q (w, x, y, z).
+
+    Attributes:
+        name: sequence (bag) name. frame: (N,) frame index in the sequence's cache; stamp_ns: (N,) int64.
+        t_gt, q_gt: (N, 3), (N, 4) ground truth. t_hyp, q_hyp: (N, K, 3), (N, K, 4) hypotheses; hypothesis 0 is the
+        K = 1 answer. Baselines (optional): t_meanpose/q_meanpose and t_retrieval/q_retrieval (N, 3)/(N, 4).
+        seen: (N,) bool or None.
+    """
+
+    name: str
+    frame: np.ndarray
+    stamp_ns: np.ndarray
+    t_gt: np.ndarray
+    q_gt: np.ndarray
+    t_hyp: np.ndarray
+    q_hyp: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+    seen: np.ndarray | None = None
+
+    @property
+    def t_pred(self) -> np.ndarray:
+        return self.t_hyp[:, 0]
+
+    @property
+    def q_pred(self) -> np.ndarray:
+        return self.q_hyp[:, 0]
+
+    def kmean(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t (N, 3), q (N, 4)) mean of the K hypotheses."""
+        return self.t_hyp.mean(axis=1), quat_mean(self.q_hyp)
+
+    def save_npz(self, path: str | os.PathLike) -> None:
+        arrays = {
+            "frame": self.frame,
+            "stamp_ns": self.stamp_ns,
+            "t_gt": self.t_gt,
+            "q_gt": self.q_gt,
+            "t_hyp": self.t_hyp,
+            "q_hyp": self.q_hyp,
+        }
+        if self.seen is not None:
+            arrays["seen"] = self.seen
+        for k, v in self.extra.items():
+            arrays[f"extra_{k}"] = v
+        np.savez_compressed(path, name=np.array(self.name), **arrays)
+
+    @classmethod
+    def load_npz(cls, path: str | os.PathLike) -> Predictions:
+        with np.load(path, allow_pickle=False) as z:
+            extra = {k[len("extra_") :]: z[k] for k in z.files if k.startswith("extra_")}
+            return cls(
+                name=str(z["name"]),
+                frame=z["frame"],
+                stamp_ns=z["stamp_ns"],
+                t_gt=z["t_gt"],
+                q_gt=z["q_gt"],
+                t_hyp=z["t_hyp"],
+                q_hyp=z["q_hyp"],
+                extra=extra,
+                seen=z["seen"] if "seen" in z.files else None,
+            )
+
+    def save_csv(self, path: str | os.PathLike) -> None:
+        """One row per frame: stamp, ground truth, K=1 prediction, errors (and the K-mean when K > 1)."""
+        t_err = translation_error_m(self.t_pred, self.t_gt)
+        r_err = rotation_error_deg(self.q_pred, self.q_gt)
+        cols = ["frame", "stamp_ns", "tx", "ty", "tz", "qw", "qx", "qy", "qz"]
+        cols += ["tx_hat", "ty_hat", "tz_hat", "qw_hat", "qx_hat", "qy_hat", "qz_hat", "err_t_m", "err_r_deg"]
+        if self.seen is not None:
+            cols.append("seen")
+        with open(path, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            for i in range(len(self.frame)):
+                row = [int(self.frame[i]), int(self.stamp_ns[i])]
+                row += [f"{v:.6f}" for v in self.t_gt[i]] + [f"{v:.9f}" for v in self.q_gt[i]]
+                row += [f"{v:.6f}" for v in self.t_pred[i]] + [f"{v:.9f}" for v in self.q_pred[i]]
+                row += [f"{t_err[i]:.6f}", f"{r_err[i]:.6f}"]
+                if self.seen is not None:
+                    row.append(int(self.seen[i]))
+                w.writerow(row)
+
+
+def quat_mean(q: np.ndarray) -> np.ndarray:
+    """Markley mean of unit quaternions along axis -2: (..., K, 4) -> (..., 4) with w >= 0 (sign-invariant)."""
+    q = quat_normalize(q)
+    m = np.einsum("...ki,...kj->...ij", q, q)
+    _, vecs = np.linalg.eigh(m)
+    out = vecs[..., :, -1]
+    return np.where(out[..., :1] < 0, -out, out)
+
+
+# --- errors and summaries -------------------------------------------------------------------------------------
+
+
+def errors(t_hat: np.ndarray, q_hat: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position error (N,) m, orientation error (N,) deg)."""
+    return translation_error_m(t_hat, t_gt), rotation_error_deg(q_hat, q_gt)
+
+
+def summarize(t_err: np.ndarray, r_err: np.ndarray) -> dict[str, float]:
+    """{mean_t_m, mean_r_deg, median_t_m, median_r_deg, n}; NaN statistics for an empty selection."""
+    n = int(np.size(t_err))
+    if n == 0:
+        return {"mean_t_m": math.nan, "mean_r_deg": math.nan, "median_t_m": math.nan, "median_r_deg": math.nan, "n": 0}
+    return {
+        "mean_t_m": float(np.mean(t_err)),
+        "mean_r_deg": float(np.mean(r_err)),
+        "median_t_m": float(np.median(t_err)),
+        "median_r_deg": float(np.median(r_err)),
+        "n": n,
+    }
+
+
+def table(per_sequence: dict[str, dict[str, float]]) -> dict:
+    """The paper's table: ``{sequences: {name: stats}, average: {stat: mean over sequences}}``."""
+    avg: dict[str, float] = {}
+    for k in STAT_KEYS:
+        vals = [s[k] for s in per_sequence.values() if s.get("n", 1) and not math.isnan(s[k])]
+        avg[k] = float(np.mean(vals)) if vals else math.nan
+    avg["n"] = int(sum(int(s.get("n", 0)) for s in per_sequence.values()))
+    return {"sequences": per_sequence, "average": avg}
+
+
+def seen_mask(
+    t: np.ndarray,
+    q: np.ndarray,
+    t_train: np.ndarray,
+    q_train: np.ndarray,
+    radius_m: float = 5.0,
+    heading_deg: float = 30.0,
+    chunk: int = 1024,
+) -> np.ndarray:
+    """(N,) True where a training pose lies within ``radius_m`` (3D) with |heading difference| <= ``heading_deg``."""
+    t = np.asarray(t, np.float64)
+    t_train = np.asarray(t_train, np.float64)
+    if t_train.shape[0] == 0:
+        return np.zeros(t.shape[0], bool)
+    yaw = euler_from_quat(q)[:, 2]
+    yaw_train = euler_from_quat(q_train)[:, 2]
+    cos_lim = math.cos(math.radians(heading_deg))
+    out = np.zeros(t.shape[0], bool)
+    for s in range(0, t.shape[0], chunk):
+        d2 = ((t[s : s + chunk, None, :] - t_train[None, :, :]) ** 2).sum(-1)
+        close = d2 <= radius_m**2
+        same_heading = np.cos(yaw[s : s + chunk, None] - yaw_train[None, :]) >= cos_lim - 1e-12
+        out[s : s + chunk] = np.any(close & same_heading, axis=1)
+    return out
+
+
+def mean_pose(t_train: np.ndarray, q_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mean training pose: (mean translation (3,), Markley mean rotation (4,))."""
+    return np.asarray(t_train, np.float64).mean(axis=0), quat_mean(np.asarray(q_train, np.float64))
+
+
+# --- calibration ------------------------------------------------------------------------------------------------
+
+
+def rotvec_between(q_ref: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Rotation vector (..., 3) rad of q_ref^-1 q (the rotation of q seen from q_ref)."""
+    return 2.0 * quat_log(quat_mul(quat_conj(q_ref), q))
+
+
+def _nees(samples: np.ndarray, err: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
+    """samples (N, K, d) deviations from their mean's reference, err (N, d) -> NEES (N,) with the sample covariance."""
+    k = samples.shape[1]
+    dev = samples - samples.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", dev, dev) / max(k - 1, 1) + ridge * np.eye(samples.shape[2])
+    sol = np.linalg.solve(cov, err[..., None])[..., 0]
+    return np.einsum("ni,ni->n", err, sol)
+
+
+def calibration(t_hyp: np.ndarray, q_hyp: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray) -> dict[str, float]:
+    """Calibration of the K-hypothesis covariance (K >= 2) against the K-mean's error (see the module docstring)."""
+    t_hyp = np.asarray(t_hyp, np.float64)
+    k = t_hyp.shape[1]
+    if k < 2:
+        raise ConfigError(f"calibration needs K >= 2 hypotheses per frame; found K = {k}")
+    t_mean = t_hyp.mean(axis=1)
+    q_mean = quat_mean(q_hyp)
+    nees_t = _nees(t_hyp, t_gt - t_mean)
+    nees_xy = _nees(t_hyp[..., :2], (t_gt - t_mean)[:, :2])
+    rv = rotvec_between(q_mean[:, None, :], q_hyp)
+    nees_r = _nees(rv, rotvec_between(q_mean, q_gt))
+    return {
+        "k": int(k),
+        "mean_nees_t": float(np.mean(nees_t)),
+        "median_nees_t": float(np.median(nees_t)),
+        "share_1sigma_t": float(np.mean(nees_t <= 1.0)),
+        "share_2sigma_t": float(np.mean(nees_t <= 4.0)),
+        "share_1sigma_xy": float(np.mean(nees_xy <= 1.0)),
+        "share_2sigma_xy": float(np.mean(nees_xy <= 4.0)),
+        "mean_nees_r": float(np.mean(nees_r)),
+        "share_1sigma_r": float(np.mean(nees_r <= 1.0)),
+        "share_2sigma_r": float(np.mean(nees_r <= 4.0)),
+        "expected_share_1sigma_3d": CHI2_3DOF[0],
+        "expected_share_2sigma_3d": CHI2_3DOF[1],
+        "expected_share_1sigma_2d": CHI2_2DOF[0],
+        "expected_share_2sigma_2d": CHI2_2DOF[1],
+        "expected_mean_nees": 3.0,
+        "mean_std_t_m": float(np.mean(np.sqrt(np.trace(_cov(t_hyp), axis1=1, axis2=2)))),
+    }
+
+
+def _cov(samples: np.ndarray) -> np.ndarray:
+    dev = samples - samples.mean(axis=1, keepdims=True)
+    return np.einsum("nki,nkj->nij", dev, dev) / max(samples.shape[1] - 1, 1)
+
+
+# --- model inference --------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def encode_frames(
+    encode: Callable[[torch.Tensor], torch.Tensor],
+    images: Callable[[np.ndarray], np.ndarray],
+    n_frames: int,
+    batch_size: int = 32,
+) -> torch.Tensor:
+    """Every frame encoded once: ``images(indices) -> (n, 5, H, W)`` float32 -> features (n_frames, D)."""
+    out = []
+    for s in range(0, n_frames, batch_size):
+        idx = np.arange(s, min(s + batch_size, n_frames))
+        out.append(encode(torch.from_numpy(np.ascontiguousarray(images(idx), dtype=np.float32))).float())
+    return torch.cat(out, 0)
+
+
+@torch.no_grad()
+def decode_windows(
+    decode: Callable[[torch.Tensor, int, torch.Generator], torch.Tensor],
+    features: torch.Tensor,
+    windows: np.ndarray,
+    k: int,
+    batch_size: int = 32,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Normalised hypotheses of the newest frame of each window.
+
+    Args:
+        decode: ``decode(window_features (B, 3, D), k, generator) -> (B, K, 6)``.
+        features: (F, D) per-frame features; windows: (N, 3) frame indices oldest -> newest.
+    Returns:
+        (N, K, 6).
+    """
+    gen = torch.Generator(device=features.device).manual_seed(seed)
+    out = []
+    for s in range(0, windows.shape[0], batch_size):
+        w = torch.from_numpy(np.asarray(windows[s : s + batch_size], np.int64)).to(features.device)
+        out.append(decode(features[w], k, gen))
+    return torch.cat(out, 0)
+
+
+# --- reports ----------------------------------------------------------------------------------------------------
+
+
+def markdown_table(rows: dict[str, dict], digits: int = 2) -> str:
+    """Rows {method: table(...)} -> a markdown table: one column per sequence + the average, cells 'm / deg'."""
+    if not rows:
+        return ""
+    names = list(next(iter(rows.values()))["sequences"])
+    head = "| Method | " + " | ".join(names) + " | Average |"
+    sep = "|" + "---|" * (len(names) + 2)
+    lines = [head, sep]
+    for method, tab in rows.items():
+        cells = []
+        for n in names:
+            s = tab["sequences"].get(n)
+            cells.append(_cell(s, digits))
+        cells.append(_cell(tab["average"], digits))
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Cells: mean position error (m) / mean orientation error (deg); medians in the JSON.")
+    return "\n".join(lines) + "\n"
+
+
+def _cell(s: dict | None, digits: int) -> str:
+    if s is None or math.isnan(s["mean_t_m"]):
+        return "-"
+    return f"{s['mean_t_m']:.{digits}f} m / {s['mean_r_deg']:.{digits}f} deg"
+
+
+def write_json(path: str | os.PathLike, obj: object) -> None:
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(obj, fh, indent=2, sort_keys=False, allow_nan=True)
+        fh.write("\n")
+
+
+def report(preds: Sequence[Predictions]) -> dict[str, dict]:
+    """All result rows over a set of sequences: model K=1, K-mean, baselines, seen/novel splits.
+
+    Returns {row name: table(...)}; rows with no frames anywhere are left out.
+    """
+    rows: dict[str, dict[str, dict[str, float]]] = {
+        "model (K=1)": {},
+        "model (K-mean)": {},
+        "mean training pose": {},
+        "Scan Context retrieval": {},
+        "model (K=1), seen": {},
+        "model (K=1), novel": {},
+    }
+    for p in preds:
+        te, re = errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
+        rows["model (K=1)"][p.name] = summarize(te, re)
+        if p.t_hyp.shape[1] > 1:
+            tm, qm = p.kmean()
+            rows["model (K-mean)"][p.name] = summarize(*errors(tm, qm, p.t_gt, p.q_gt))
+        if "t_meanpose" in p.extra:
+            rows["mean training pose"][p.name] = summarize(
+                *errors(p.extra["t_meanpose"], p.extra["q_meanpose"], p.t_gt, p.q_gt)
+            )
+        if "t_retrieval" in p.extra:
+            rows["Scan Context retrieval"][p.name] = summarize(
+                *errors(p.extra["t_retrieval"], p.extra["q_retrieval"], p.t_gt, p.q_gt)
+            )
+        if p.seen is not None:
+            rows["model (K=1), seen"][p.name] = summarize(te[p.seen], re[p.seen])
+            rows["model (K=1), novel"][p.name] = summarize(te[~p.seen], re[~p.seen])
+    return {name: table(per) for name, per in rows.items() if per}
+
+
+# --- the whole evaluation -----------------------------------------------------------------------------------------
+
+
+@dataclass
+class Evaluation:
+    """What :func:`evaluate_model` produced: per-sequence predictions, result rows, calibration, model facts."""
+
+    predictions: list[Predictions]
+    rows: dict[str, dict]
+    calibration: dict[str, dict[str, float]]
+    info: dict[str, object]
+
+
+def evaluate_model(
+    model_path: str,
+    bags: Sequence[str],
+    out_dir: str | os.PathLike,
+    train_bags: Sequence[str] | None = None,
+    hypotheses: int | None = None,
+    ddim_steps: int | None = None,
+    frame: str = "base_link",
+    cache_dir: str | None = None,
+    seen_radius_m: float = 5.0,
+    seen_heading_deg: float = 30.0,
+    seed: int = 0,
+    batch_size: int = 32,
+    cloud_topic: str | None = None,
+    pose_topic: str | None = None,
+    progress: Callable[[str], None] | None = None,
+    device: str = "cpu",
+) -> Evaluation:
+    """Evaluate a checkpoint or model file on test bags and write predictions, tables and JSON under ``out_dir``.
+
+    Args:
+        model_path: training checkpoint, run directory or exported model file.
+        bags: test bags (one sequence each). train_bags: the training bags for the seen/novel split and the
+            baselines (default: the bag paths recorded in the model, where they still exist; else no baselines).
+        hypotheses: K (default the model's); ddim_steps: DDIM steps (default the model's).
+        frame: the pose frame scored: "base_link" or "sensor" (composed with each bag's extrinsic).
+        cache_dir: frame cache (default ``out_dir/cache``).
+        progress: called with a short message per stage (the CLI prints it). device: "cpu", "cuda" or "auto".
+    Files written: ``predictions/<seq>.npz`` and ``.csv``, ``results.json`` (all rows), ``table.json`` (the paper's
+    format for the K = 1 model), ``results.md``, ``calibration.json`` (K > 1).
+    """
+    from biloc_core.data.cache import CacheSettings, FrameCache, build_cache
+    from biloc_core.data.windows import window_indices
+    from biloc_core.projection import ProjectionConfig
+    from biloc_core.retrieval import ScanContextConfig, ScanContextIndex
+    from biloc_core.train import frame_poses, load_model
+
+    say = progress or (lambda _msg: None)
+    out = os.fspath(out_dir)
+    os.makedirs(os.path.join(out, "predictions"), exist_ok=True)
+    from biloc_core.train import resolve_device
+
+    dev = resolve_device(device)
+    model, info = load_model(model_path)
+    model.to(dev)
+    k = int(hypotheses or info.hypotheses)
+    steps = int(ddim_steps or info.ddim_steps)
+    model_frame = str(info.training_data.get("pose_frame", "base_link"))
+    if frame not in ("base_link", "sensor"):
+        raise ConfigError(f"frame must be 'base_link' or 'sensor'; found {frame!r}")
+    proj = ProjectionConfig.from_dict(info.projection)
+    cloud_topic = cloud_topic or info.training_data.get("cloud_topic")
+    pose_topic = pose_topic or info.training_data.get("pose_topic")
+    settings = CacheSettings(projection=proj, cloud_topic=cloud_topic, pose_topic=pose_topic)
+    cdir = cache_dir or os.path.join(out, "cache")
+    say(f"caching {len(bags)} test bag(s)")
+    build_cache(list(bags), cdir, settings)
+    cache = FrameCache.open(cdir, list(bags), settings)
+    t_gt_all, q_gt_all = frame_poses(cache, frame)
+    t_model_all, q_model_all = frame_poses(cache, model_frame)  # what the model's output means, for conversion
+
+    if train_bags is None:
+        recorded = [p for p in info.training_data.get("bag_paths", []) if os.path.exists(p)]
+        train_bags = recorded if recorded else None
+    sc_cfg = ScanContextConfig()
+    index = None
+    t_tr = q_tr = None
+    if train_bags:
+        say(f"caching {len(train_bags)} training bag(s) for baselines")
+        build_cache(list(train_bags), cdir, settings)
+        tcache = FrameCache.open(cdir, list(train_bags), settings)
+        t_tr, q_tr = frame_poses(tcache, frame)
+        say(f"Scan Context over {len(tcache)} training frames")
+        descs = np.stack([_sc_of(tcache.image(i), proj, sc_cfg) for i in range(len(tcache))])
+        index = ScanContextIndex(descs, t_tr, q_tr, sc_cfg)
+
+    preds: list[Predictions] = []
+    for b, part in enumerate(cache.bags):
+        windows, _ = window_indices(cache, [b])
+        if windows.shape[0] == 0:
+            continue
+        say(f"{part.name}: encoding {len(part)} frames, decoding {windows.shape[0]} windows (K={k}, {steps} steps)")
+        lo = int(cache.offsets[b])
+        feats = encode_frames(
+            lambda x: model.encode(x.to(dev)), lambda idx, lo=lo: cache.images(idx + lo), len(part), batch_size
+        )
+        hyp = decode_windows(
+            lambda f, kk, g: model.decode(f, steps=steps, k=kk, generator=g), feats, windows - lo, k, batch_size, seed
+        )
+        t_hyp, q_hyp = model.denormalize_poses(hyp)  # (N, K, 3), (N, K, 4) in the model's frame
+        newest = windows[:, -1]
+        if model_frame != frame:
+            t_hyp, q_hyp = _convert_frame(
+                t_hyp, q_hyp, t_model_all[newest], q_model_all[newest], t_gt_all[newest], q_gt_all[newest]
+            )
+        p = Predictions(
+            name=part.name,
+            frame=newest - lo,
+            stamp_ns=cache.stamps_ns[newest],
+            t_gt=t_gt_all[newest],
+            q_gt=q_gt_all[newest],
+            t_hyp=t_hyp,
+            q_hyp=q_hyp,
+        )
+        if t_tr is not None and q_tr is not None and index is not None:
+            tm, qm = mean_pose(t_tr, q_tr)
+            p.extra["t_meanpose"] = np.tile(tm, (len(newest), 1))
+            p.extra["q_meanpose"] = np.tile(qm, (len(newest), 1))
+            est = [index.estimate_pose(_sc_of(cache.image(int(i)), proj, sc_cfg)) for i in newest]
+            p.extra["t_retrieval"] = np.stack([e[0] for e in est])
+            p.extra["q_retrieval"] = np.stack([e[1] for e in est])
+            p.extra["retrieval_distance"] = np.array([e[3] for e in est])
+            p.seen = seen_mask(p.t_gt, p.q_gt, t_tr, q_tr, seen_radius_m, seen_heading_deg)
+        p.save_npz(os.path.join(out, "predictions", f"{part.name}.npz"))
+        p.save_csv(os.path.join(out, "predictions", f"{part.name}.csv"))
+        preds.append(p)
+    if not preds:
+        raise ConfigError(f"no valid windows in the test bags {list(bags)}")
+
+    rows = report(preds)
+    calib = {p.name: calibration(p.t_hyp, p.q_hyp, p.t_gt, p.q_gt) for p in preds} if k > 1 else {}
+    facts = {
+        "model": os.path.abspath(model_path),
+        "architecture": info.model.name,
+        "hypotheses": k,
+        "ddim_steps": steps,
+        "frame": frame,
+        "train_bags": list(train_bags or []),
+        "seen_rule": {"radius_m": seen_radius_m, "heading_deg": seen_heading_deg},
+        "retrieval": "Scan Context (20 rings x 60 sectors, 80 m, 10 ring-key candidates) over the training frames"
+        if index is not None
+        else None,
+        "seed": seed,
+    }
+    write_json(os.path.join(out, "results.json"), {"info": facts, "rows": rows, "calibration": calib})
+    write_json(os.path.join(out, "table.json"), {k2: v for k2, v in rows["model (K=1)"].items()})
+    if calib:
+        write_json(os.path.join(out, "calibration.json"), calib)
+    md = [f"# Evaluation of `{os.path.basename(model_path)}` ({info.model.name})", ""]
+    md.append(
+        f"K = {k} hypotheses, {steps} DDIM steps, frame scored: {frame}. Errors of the newest frame of every "
+        "window: position |t^ - t| (m, 3D), orientation 2 arccos|<q, q^>| (deg)."
+    )
+    md.append("")
+    md.append(markdown_table(rows))
+    if calib:
+        md.append("## Calibration of the K-hypothesis covariance")
+        md.append("")
+        md.append(
+            "| Sequence | mean NEES t (3) | in 1 sigma (0.20) | in 2 sigma (0.74) | xy 1 / 2 sigma (0.39 / 0.86) "
+            "| mean NEES r (3) |"
+        )
+        md.append("|---|---|---|---|---|---|")
+        for name, c in calib.items():
+            md.append(
+                f"| {name} | {c['mean_nees_t']:.2f} | {c['share_1sigma_t']:.2f} | {c['share_2sigma_t']:.2f} | "
+                f"{c['share_1sigma_xy']:.2f} / {c['share_2sigma_xy']:.2f} | {c['mean_nees_r']:.2f} |"
+            )
+        md.append("")
+    with open(os.path.join(out, "results.md"), "w", encoding="utf-8") as fh:
+        fh.write("\n".join(md) + "\n")
+    return Evaluation(preds, rows, calib, facts)
+
+
+def _sc_of(image_mask: tuple[np.ndarray, np.ndarray], proj: object, cfg: object) -> np.ndarray:
+    from biloc_core.retrieval import points_from_range_image, scan_context
+
+    img, mask = image_mask
+    return scan_context(points_from_range_image(img, mask, proj.mean, proj.std), cfg)  # type: ignore[attr-defined]
+
+
+def _convert_frame(
+    t_hyp: np.ndarray, q_hyp: np.ndarray, t_from: np.ndarray, q_from: np.ndarray, t_to: np.ndarray, q_to: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Re-express predicted poses of frame A as poses of frame B using the known rigid offset A -> B of each frame
+    (T_B = T_A * (T_A_gt^-1 T_B_gt)); (N, K, 3/4) predictions, (N, 3/4) ground truths of A and B."""
+    from biloc_core.geometry import compose, invert
+
+    ti, qi = invert(t_from, q_from)
+    t_off, q_off = compose(ti, qi, t_to, q_to)  # (N, 3), (N, 4): pose of B in A
+    kk = t_hyp.shape[1]
+    t_off = np.repeat(t_off[:, None], kk, axis=1)
+    q_off = np.repeat(q_off[:, None], kk, axis=1)
+    return compose(t_hyp, q_hyp, t_off, q_off)

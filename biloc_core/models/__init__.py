@@ -1,0 +1,1 @@
+"""Networks of the BiLoc comparison: student backbones (ReActNet-ViT, BinaryViT, BHViT), teacher, decoder."""

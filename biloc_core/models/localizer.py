@@ -1,0 +1,166 @@
+"""The full localizer: a frame encoder (backbone) + the pose denoiser + the diffusion schedule.
+
+Online use encodes each scan ONCE (``encode``) and decodes a window of three cached features (``decode``): frames
+oldest -> newest, the newest frame's pose is the output. Training uses ``loss`` (DiffLoc's: L1 between predicted
+and true noise over all frames + L1 between their frame-to-frame differences).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from biloc_core.diffusion import DiffusionSchedule
+from biloc_core.errors import ConfigError
+from biloc_core.models.denoiser import POSE_DIM, PoseDenoiser
+from biloc_core.models.poses import PoseStats
+
+WINDOW = 3
+
+
+class Localizer(nn.Module):
+    """backbone: (N, C, H, W) -> (N, D) with attribute ``feature_dim``; denoiser: :class:`PoseDenoiser`.
+
+    ``ddim_steps`` and ``hypotheses`` are the decode defaults (10 / 1 for Oxford, 15 for NCLT). ``pose_stats`` (set
+    by training or by loading a model file) de-normalises the decoded poses.
+    """
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        denoiser: PoseDenoiser,
+        schedule: DiffusionSchedule,
+        ddim_steps: int = 10,
+        hypotheses: int = 1,
+    ) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.denoiser = denoiser
+        self.schedule = schedule
+        self.ddim_steps = int(ddim_steps)
+        self.hypotheses = int(hypotheses)
+        self.pose_stats: PoseStats | None = None
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.denoiser.feature_dim)
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """One feature per frame: images (N, C, H, W) normalised range images -> (N, D)."""
+        return self.backbone(images)
+
+    def decode_window(
+        self,
+        features: torch.Tensor,
+        steps: int | None = None,
+        k: int | None = None,
+        generator: torch.Generator | None = None,
+        x_init: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """DDIM-decode the poses of all frames: features (B, 3, D) -> normalised poses (B, K, 3, 6).
+
+        The K hypotheses of every window run as one batch of B * K from x_T ~ N(0, I) drawn with ``generator`` (on
+        the features' device), or from ``x_init`` (B, K, 3, 6) when given (e.g. an oracle test).
+        """
+        steps = self.ddim_steps if steps is None else int(steps)
+        k = self.hypotheses if k is None else int(k)
+        if features.ndim != 3 or features.shape[1] != WINDOW or features.shape[2] != self.feature_dim:
+            raise ConfigError(
+                f"expected window features (B, {WINDOW}, {self.feature_dim}), got {tuple(features.shape)}"
+            )
+        if k < 1:
+            raise ConfigError(f"hypotheses k must be >= 1, got {k}")
+        b = features.shape[0]
+        z = features.repeat_interleave(k, dim=0)  # (B*K, 3, D)
+        if x_init is None:
+            x = torch.randn(
+                (b * k, WINDOW, POSE_DIM), generator=generator, device=features.device, dtype=features.dtype
+            )
+        else:
+            if tuple(x_init.shape) != (b, k, WINDOW, POSE_DIM):
+                raise ConfigError(f"x_init must be {(b, k, WINDOW, POSE_DIM)}, got {tuple(x_init.shape)}")
+            x = x_init.reshape(b * k, WINDOW, POSE_DIM)
+        x0 = self.schedule.ddim_sample(lambda xt, t: self.denoiser(xt, t, z), x, steps)
+        return x0.reshape(b, k, WINDOW, POSE_DIM)
+
+    def decode(
+        self,
+        features: torch.Tensor,
+        steps: int | None = None,
+        k: int | None = None,
+        generator: torch.Generator | None = None,
+        x_init: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Normalised pose hypotheses of the NEWEST frame: features (B, 3, D) -> (B, K, 6) [t_norm, log q]."""
+        return self.decode_window(features, steps, k, generator, x_init)[:, :, -1]
+
+    def forward(self, images: torch.Tensor, steps: int | None = None, k: int | None = None) -> torch.Tensor:
+        """images (B, 3, C, H, W) -> (B, K, 6): encode the three frames, decode the newest frame's pose."""
+        b = images.shape[0]
+        feats = self.encode(images.flatten(0, 1)).reshape(b, WINDOW, -1)
+        return self.decode(feats, steps, k)
+
+    def window_features(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, 3, C, H, W) -> features (B, 3, D), frames encoded independently with shared weights."""
+        if images.ndim != 5 or images.shape[1] != WINDOW:
+            raise ConfigError(f"expected window images (B, {WINDOW}, C, H, W), got {tuple(images.shape)}")
+        b = images.shape[0]
+        return self.encode(images.flatten(0, 1)).reshape(b, WINDOW, -1)
+
+    def loss(
+        self,
+        batch: Mapping[str, torch.Tensor],
+        noise_samples: int = 1,
+        generator: torch.Generator | None = None,
+        timesteps: Sequence[int] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """DiffLoc's loss on a batch of windows.
+
+        ``batch``: "poses" (B, 3, 6) normalised [t_norm, log q] and either "images" (B, 3, C, H, W) or "features"
+        (B, 3, D) (precomputed with :meth:`encode`, e.g. to encode each distinct frame once). With
+        ``noise_samples`` = S every window is diffused S times (independent t and noise) per encoder pass.
+        t is drawn uniformly from [0, T) (DiffLoc) or, with ``timesteps``, uniformly from those values (e.g. the
+        DDIM schedule's, to fit exactly the steps a decode visits).
+        Returns {"loss", "noise_l1", "delta_l1", "features" (B, 3, D)}:
+        loss = mean|eps_hat - eps| + mean|diff(eps_hat) - diff(eps)| (frame-to-frame differences along the window).
+        """
+        poses = batch["poses"]
+        feats = batch["features"] if "features" in batch else self.window_features(batch["images"])
+        if poses.ndim != 3 or poses.shape[1:] != (WINDOW, POSE_DIM) or poses.shape[0] != feats.shape[0]:
+            raise ConfigError(f"expected poses ({feats.shape[0]}, {WINDOW}, {POSE_DIM}), got {tuple(poses.shape)}")
+        s = int(noise_samples)
+        x0 = poses.to(feats.dtype).repeat_interleave(s, dim=0)
+        z = feats.repeat_interleave(s, dim=0)
+        m = x0.shape[0]
+        if timesteps is None:
+            t = torch.randint(0, self.schedule.timesteps, (m,), generator=generator, device=x0.device)
+        else:
+            choices = torch.as_tensor(list(timesteps), dtype=torch.long, device=x0.device)
+            if choices.numel() == 0 or int(choices.min()) < 0 or int(choices.max()) >= self.schedule.timesteps:
+                raise ConfigError(f"timesteps must lie in [0, {self.schedule.timesteps}), got {list(timesteps)}")
+            t = choices[torch.randint(0, choices.numel(), (m,), generator=generator, device=x0.device)]
+        noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+        eps_hat = self.denoiser(self.schedule.q_sample(x0, t, noise), t, z)
+        noise_l1 = F.l1_loss(eps_hat, noise)
+        delta_l1 = F.l1_loss(eps_hat[:, 1:] - eps_hat[:, :-1], noise[:, 1:] - noise[:, :-1])
+        return {"loss": noise_l1 + delta_l1, "noise_l1": noise_l1, "delta_l1": delta_l1, "features": feats}
+
+    # --- pose (de)normalisation -------------------------------------------------------------------------------
+
+    def _stats(self) -> PoseStats:
+        if self.pose_stats is None:
+            raise ConfigError("the localizer has no pose statistics (set .pose_stats or load a model file)")
+        return self.pose_stats
+
+    def normalize_poses(self, t: np.ndarray, q: np.ndarray) -> torch.Tensor:
+        """t (..., 3) metres float64, q (..., 4) (w, x, y, z) -> float32 tensor (..., 6) [t_norm, log q]."""
+        return torch.from_numpy(self._stats().encode(t, q).astype(np.float32))
+
+    def denormalize_poses(self, poses: torch.Tensor | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(..., 6) normalised -> (t (..., 3) metres float64, q (..., 4) unit, w >= 0)."""
+        x = poses.detach().cpu().double().numpy() if isinstance(poses, torch.Tensor) else np.asarray(poses)
+        return self._stats().decode(x)

@@ -1,0 +1,787 @@
+"""Training from bags: the teacher stage and the student stage (any preset, with or without the auxiliary objective).
+
+The loop reads top to bottom in :func:`train`:
+
+1. results folder ``RUN_DIR``: ``config.yaml`` (the recipe as used), ``git.json`` (commit of the code),
+   ``metrics.jsonl`` (one line per step and per epoch), ``checkpoint.safetensors`` (every epoch, atomic),
+   ``best.safetensors`` (lowest validation position error);
+2. the frame cache (built once; bags already cached are skipped) and the windows (``biloc_core.data``);
+3. the model from its preset, with the training poses' statistics;
+4. student + auxiliary objective: offline teacher features, computed ONCE per cached frame with the teacher
+   checkpoint and stored beside the cache (``<cache>/<bag>/teacher-<id>.npy``); the student never runs the teacher;
+5. AdamW + linear warm-up + cosine per iteration, gradient clipping, optional bf16 autocast;
+6. each step encodes every distinct frame of the batch once (a frame is the newest of one window and an older
+   frame of others) and gathers the window features from them;
+7. torch.distributed: under ``torchrun`` (WORLD_SIZE > 1) the model is wrapped in DistributedDataParallel, windows
+   are split by DistributedSampler, the global batch is ``train.batch_size`` and only rank 0 writes files.
+
+Randomness is reproducible and independent of how a batch is split over ranks: the window order comes from
+DistributedSampler(seed, epoch), and the diffusion timestep and noise of every window from its own generator
+seeded by (seed, epoch, window index). Dropout / drop-path use the global torch RNG, saved in checkpoints; a run
+killed and resumed repeats the interrupted epoch from the last checkpoint and reproduces the uninterrupted losses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+import yaml
+from torch import nn
+
+from biloc_core import modelfile
+from biloc_core.checkpoint import Checkpoint, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from biloc_core.config import RunConfig, resolve_path
+from biloc_core.data.cache import CacheSettings, FrameCache, build_cache
+from biloc_core.data.windows import window_indices
+from biloc_core.errors import CacheError, ConfigError, ModelFileError
+from biloc_core.geometry import compose
+from biloc_core.modelfile import FORMAT as MODEL_FORMAT
+from biloc_core.modelfile import ModelInfo
+from biloc_core.models.denoiser import POSE_DIM
+from biloc_core.models.localizer import WINDOW, Localizer
+from biloc_core.models.poses import PoseStats
+from biloc_core.models.registry import ModelConfig, build_model, get_config
+from biloc_core.objectives import AuxiliaryObjective, aux_active, stop_epoch_for
+from biloc_core.optim import WarmupCosine, build_adamw
+from biloc_core.projection import ProjectionConfig
+
+CHECKPOINT = "checkpoint.safetensors"
+BEST = "best.safetensors"
+METRICS = "metrics.jsonl"
+
+
+# --- model and data setup ---------------------------------------------------------------------------------------
+
+
+def model_config_from(cfg: RunConfig) -> ModelConfig:
+    """The registry preset ``model.preset`` with ``model.overrides`` merged in (nested dicts merge key by key)."""
+    base = get_config(cfg.model.preset).to_dict()
+    merged = _deep_merge(base, cfg.model.overrides)
+    merged["diffusion"]["ddim_steps"] = cfg.model.ddim_steps
+    merged["diffusion"]["hypotheses"] = cfg.model.hypotheses
+    return ModelConfig.from_dict(merged)
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def cache_settings_from(cfg: RunConfig) -> CacheSettings:
+    """Cache settings of a recipe: projection from the sensor preset (ring rows) or defaults, plus overrides."""
+    if cfg.data.sensor:
+        proj = ProjectionConfig.for_sensor(cfg.data.sensor, **cfg.data.projection)
+    else:
+        proj = ProjectionConfig.from_dict(cfg.data.projection)
+    return CacheSettings(projection=proj, cloud_topic=cfg.data.cloud_topic, pose_topic=cfg.data.pose_topic)
+
+
+def frame_poses(cache: FrameCache, pose_frame: str) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N, 3), (N, 4) of the scored frame: the cached base_link poses, or composed with the bag's extrinsic."""
+    if pose_frame == "base_link":
+        return cache.t, cache.q
+    if pose_frame != "sensor":
+        raise ConfigError(f"pose frame must be 'base_link' or 'sensor'; found {pose_frame!r}")
+    ts, qs = [], []
+    for b, part in enumerate(cache.bags):
+        e = part.meta["extrinsic"]
+        sl = slice(int(cache.offsets[b]), int(cache.offsets[b + 1]))
+        t, q = compose(cache.t[sl], cache.q[sl], np.asarray(e["t"]), np.asarray(e["q"]))
+        ts.append(t)
+        qs.append(q)
+    return np.concatenate(ts), np.concatenate(qs)
+
+
+def open_cache(cfg: RunConfig, bags: list[str], cache_dir: str, build: bool) -> FrameCache:
+    """Build (when ``build``) and open the cache of ``bags`` in order."""
+    settings = cache_settings_from(cfg)
+    paths = [resolve_path(cfg, b) for b in bags]
+    missing = [p for p in paths if not os.path.exists(p)]
+    if missing:
+        raise CacheError(f"bags not found: {missing}")
+    if build:
+        build_cache(paths, cache_dir, settings)
+    return FrameCache.open(cache_dir, paths, settings)
+
+
+def augmented_parts(cfg: RunConfig, cache_dir: str) -> list:
+    """The augmented copies of the training bags (``augment.*``), built once beside the plain cache."""
+    from biloc_core.augment import build_augmented_copies
+
+    a = cfg.augment
+    params = {
+        "p_translate": a.p_translate,
+        "translate_m": tuple(tuple(r) for r in a.translate_m),
+        "p_rotate": a.p_rotate,
+        "roll_deg": a.roll_deg,
+        "pitch_deg": a.pitch_deg,
+        "yaw_deg": a.yaw_deg,
+    }
+    bags = [resolve_path(cfg, b) for b in cfg.data.bags]
+    return build_augmented_copies(
+        bags, cache_dir, cache_settings_from(cfg), a.copies, cfg.train.seed, a.label_mode, params
+    )
+
+
+# --- offline teacher features -----------------------------------------------------------------------------------
+
+
+@dataclass
+class TeacherFeatures:
+    """Teacher tokens of every frame of a cache, standardised with the training frames' statistics.
+
+    features: (N, Dt) float32 standardised; mean, std: (Dt,) float32 of the raw tokens; ident: teacher identity.
+    """
+
+    features: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    ident: str
+
+
+def teacher_identity(path: str) -> str:
+    st = os.stat(path)
+    return hashlib.sha1(f"{os.path.abspath(path)}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()[:12]
+
+
+def model_info_for(
+    cfg: RunConfig, cache: FrameCache, mcfg: ModelConfig, stats: PoseStats, teacher: str | None
+) -> ModelInfo:
+    """The model-file metadata of a run (stored in every checkpoint, so a checkpoint alone rebuilds the model)."""
+    first = cache.bags[0].meta
+    proj = cache.projection
+    convention = first.get("stamp_convention")
+    return ModelInfo(
+        model=mcfg,
+        projection=proj.to_dict(),
+        sensor=proj.sensor,
+        ring_elevations_deg=proj.ring_elevations_deg,
+        extrinsic_t=tuple(first["extrinsic"]["t"]),
+        extrinsic_q=tuple(first["extrinsic"]["q"]),
+        stamp_convention=convention if convention in ("start", "end") else "start",
+        pose_stats=stats,
+        map_origin=(0.0, 0.0, 0.0),
+        scan_period_s=float(np.median([b.scan_period_s for b in cache.bags])),
+        ddim_steps=mcfg.diffusion.ddim_steps,
+        hypotheses=mcfg.diffusion.hypotheses,
+        training_data={
+            "bags": [b.name for b in cache.bags],
+            "bag_paths": [b.meta["source"]["path"] for b in cache.bags],
+            "cache_keys": [b.key for b in cache.bags],
+            "pose_frame": cfg.data.pose_frame,
+            "cloud_topic": cfg.data.cloud_topic,
+            "pose_topic": cfg.data.pose_topic,
+            "stamp_convention_measured": convention,
+        },
+        extra={"stage": cfg.train.stage, "preset": cfg.model.preset, "teacher": teacher, "aux": cfg.aux.enabled},
+    )
+
+
+def load_model(path: str) -> tuple[Localizer, ModelInfo]:
+    """A localizer (eval mode, pose statistics set) from a training checkpoint (or run directory) or a model file."""
+    path = resolve_checkpoint(path)
+    fmt = _file_format(path)
+    if fmt == MODEL_FORMAT:
+        return modelfile.load_model(path)
+    ck = load_checkpoint(path)
+    info = ModelInfo.from_dict(ck.model_config)
+    model = build_model(info.model)
+    missing, unexpected = model.load_state_dict(ck.model, strict=False)
+    if missing or unexpected:
+        raise ModelFileError(f"{path!r}: weights do not fit the model (missing {missing}, unexpected {unexpected})")
+    model.pose_stats = info.pose_stats
+    model.ddim_steps = info.ddim_steps
+    model.hypotheses = info.hypotheses
+    model.eval()
+    return model, info
+
+
+def _file_format(path: str) -> str | None:
+    from safetensors import safe_open
+
+    if not os.path.isfile(path):
+        raise ModelFileError(f"model file {path!r} does not exist")
+    try:
+        with safe_open(path, framework="pt") as fh:
+            return (fh.metadata() or {}).get("format")
+    except Exception as err:  # safetensors raises its own error types on corrupt input
+        raise ModelFileError(f"{path!r} is not a readable safetensors file: {err}") from err
+
+
+def resolve_checkpoint(path: str) -> str:
+    """A run directory -> its best (else last) checkpoint; a file passes through."""
+    if os.path.isdir(path):
+        for name in (BEST, CHECKPOINT):
+            if os.path.isfile(os.path.join(path, name)):
+                return os.path.join(path, name)
+        raise ModelFileError(f"run directory {path!r} holds no {BEST} or {CHECKPOINT}")
+    return path
+
+
+@torch.no_grad()
+def teacher_features(
+    teacher_path: str,
+    cache: FrameCache,
+    train_frames: np.ndarray,
+    batch_size: int = 16,
+    device: torch.device | str = "cpu",
+) -> TeacherFeatures:
+    """Compute (or load) the teacher tokens of every cached frame; stored as ``<bag dir>/teacher-<id>.npy``.
+
+    Args:
+        teacher_path: teacher checkpoint (or run directory).
+        cache: the frames (training and, where present, augmented copies).
+        train_frames: global indices of the frames whose statistics standardise the tokens.
+    """
+    path = resolve_checkpoint(teacher_path)
+    ident = teacher_identity(path)
+    model: Localizer | None = None
+    parts = []
+    for part in cache.bags:
+        f = part.path / f"teacher-{ident}.npy"
+        if not f.exists():
+            if model is None:
+                model, info = load_model(path)
+                if ProjectionConfig.from_dict(info.projection) != cache.projection:
+                    raise ConfigError(
+                        f"teacher {path!r} was trained on other range images ({info.projection}) than this cache "
+                        f"({cache.projection.to_dict()}); use the teacher's data settings"
+                    )
+                model.to(device)
+            feats = []
+            for s in range(0, len(part), batch_size):
+                idx = range(s, min(s + batch_size, len(part)))
+                imgs = torch.from_numpy(np.stack([part.image(i)[0] for i in idx])).to(device)
+                feats.append(model.encode(imgs).float().cpu().numpy())
+            tmp = part.path / f"teacher-{ident}.tmp.npy"
+            np.save(tmp, np.concatenate(feats).astype(np.float32))
+            os.replace(tmp, f)
+        parts.append(np.load(f))
+    raw = np.concatenate(parts)
+    sel = raw[train_frames]
+    mean = sel.mean(0).astype(np.float32)
+    std = np.maximum(sel.std(0), 1e-6).astype(np.float32)
+    return TeacherFeatures(((raw - mean) / std).astype(np.float32), mean, std, ident)
+
+
+# --- one training step --------------------------------------------------------------------------------------------
+
+
+class _GradGate(torch.autograd.Function):
+    """Identity forward; backward multiplies the gradient by ``factor`` (0 cuts the auxiliary path to the backbone)."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, factor: float) -> torch.Tensor:
+        ctx.factor = factor
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        return grad * ctx.factor, None
+
+
+def window_noise(seed: int, epoch: int, window_ids: np.ndarray, timesteps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-window diffusion timestep (B,) int64 and noise (B, 3, 6), each from its own generator.
+
+    Seeded by (seed, epoch, window id), so a window gets the same draw whatever batch or rank it lands in.
+    """
+    ts, noise = [], []
+    for w in window_ids:
+        g = torch.Generator().manual_seed(_mix(seed, epoch, int(w)))
+        ts.append(torch.randint(0, timesteps, (1,), generator=g))
+        noise.append(torch.randn((1, WINDOW, POSE_DIM), generator=g))
+    return torch.cat(ts), torch.cat(noise)
+
+
+def _mix(*vals: int) -> int:
+    h = hashlib.blake2b(np.asarray(vals, np.int64).tobytes(), digest_size=8).digest()
+    return int.from_bytes(h, "little") & ((1 << 63) - 1)
+
+
+def localization_loss(
+    model: Localizer, feats: torch.Tensor, poses: torch.Tensor, t: torch.Tensor, noise: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """DiffLoc's loss with given timesteps and noise (``Localizer.loss`` draws its own; the two agree, tested).
+
+    feats (B, 3, D), poses (B, 3, 6) normalised, t (B,) int64, noise (B, 3, 6).
+    """
+    x0 = poses.to(feats.dtype)
+    eps_hat = model.denoiser(model.schedule.q_sample(x0, t, noise.to(x0.dtype)), t, feats)
+    eps_hat = eps_hat.float()
+    noise = noise.float()
+    noise_l1 = F.l1_loss(eps_hat, noise)
+    delta_l1 = F.l1_loss(eps_hat[:, 1:] - eps_hat[:, :-1], noise[:, 1:] - noise[:, :-1])
+    return {"loss": noise_l1 + delta_l1, "noise_l1": noise_l1, "delta_l1": delta_l1}
+
+
+class TrainModule(nn.Module):
+    """The localizer plus the training-only auxiliary objective, as one module for DDP.
+
+    ``forward`` takes the distinct frames of a batch and returns the losses; the gradient norms entering the
+    backbone's token from the localization and the auxiliary terms are recorded by hooks during backward
+    (``grad_norms``), the auxiliary one after the gate (0 after the stop epoch).
+    """
+
+    def __init__(self, model: Localizer, aux: AuxiliaryObjective | None = None) -> None:
+        super().__init__()
+        self.model = model
+        self.aux = aux
+        self.grad_norms: dict[str, torch.Tensor] = {}
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        inverse: torch.Tensor,
+        poses: torch.Tensor,
+        t: torch.Tensor,
+        noise: torch.Tensor,
+        z_star: torch.Tensor | None = None,
+        t_frames: torch.Tensor | None = None,
+        q_frames: torch.Tensor | None = None,
+        aux_gate: float = 1.0,
+    ) -> dict[str, torch.Tensor]:
+        """images (U, 5, H, W) distinct frames; inverse (B, 3) rows of ``images`` per window; poses (B, 3, 6);
+        t (B,), noise (B, 3, 6); z_star (U, Dt), t_frames (U, 3) metres, q_frames (U, 4) for the auxiliary terms."""
+        z = self.model.encode(images)  # (U, D)
+        self.grad_norms = {}
+        z_loc = z.view_as(z)
+        if z_loc.requires_grad:
+            z_loc.register_hook(self._recorder("loc"))
+        feats = z_loc[inverse]  # (B, 3, D)
+        out = localization_loss(self.model, feats, poses, t, noise)
+        if self.aux is not None and z_star is not None:
+            z_aux = _GradGate.apply(z, float(aux_gate))
+            if z_aux.requires_grad:
+                z_aux.register_hook(self._recorder("aux", scale=float(aux_gate)))
+            terms = self.aux(z_aux, z_star, t_frames, q_frames)
+            out["aux_total"] = terms.total
+            out["aux_feat"] = terms.feat.detach()
+            out["aux_ot"] = terms.ot.detach()
+            out["aux_var_nll"] = terms.var_nll.detach()
+            out["plan_entropy"] = terms.plan_entropy
+            out["plan_entropy_rel"] = (terms.plan_entropy - math.log(z.shape[0])) / max(math.log(z.shape[0]), 1e-9)
+            out["ot_cost_feature"] = terms.cost_feature
+            out["ot_cost_pose"] = terms.cost_pose
+            out["mask_mean"] = terms.mask.mean()
+            out["mask_std"] = terms.mask.std(unbiased=False)
+            out["mask_min"] = terms.mask.min()
+            out["mask_max"] = terms.mask.max()
+            out["sigma2"] = terms.sigma2
+            out["total"] = out["loss"] + terms.total
+        else:
+            out["total"] = out["loss"]
+        return out
+
+    def _recorder(self, name: str, scale: float = 1.0) -> Callable[[torch.Tensor], None]:
+        def hook(grad: torch.Tensor) -> None:
+            self.grad_norms[name] = grad.detach().float().norm() * scale
+
+        return hook
+
+
+# --- the loop -----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    """Where a run left its files and what it reached."""
+
+    run_dir: Path
+    epochs_done: int
+    global_step: int
+    best_val_t_m: float | None
+    last_metrics: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_dist(device: torch.device) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist()
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return _Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def resolve_device(name: str) -> torch.device:
+    """ "auto" -> the local CUDA device when present (LOCAL_RANK under torchrun), else CPU; or "cpu" / "cuda"."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"train.device is {name!r} but no CUDA device is available")
+        if name == "cuda":
+            name = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        torch.cuda.set_device(torch.device(name))
+    elif name != "cpu":
+        raise ConfigError(f"device must be 'auto', 'cpu' or 'cuda[:N]'; found {name!r}")
+    return torch.device(name)
+
+
+def git_description(path: str | os.PathLike | None = None) -> dict[str, Any]:
+    """{"commit": hash or None, "dirty": bool or None} of the repository holding this package."""
+    here = os.fspath(path) if path else os.path.dirname(os.path.abspath(__file__))
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=False
+        )
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    sha = commit.stdout.strip() if commit.returncode == 0 else None
+    return {"commit": sha, "dirty": bool(status.stdout.strip()) if status.returncode == 0 else None}
+
+
+def _float(v: Any) -> float:
+    return float(v.detach().float().item()) if isinstance(v, torch.Tensor) else float(v)
+
+
+class _Metrics:
+    """metrics.jsonl writer (rank 0); on resume, lines after the checkpoint's step are dropped."""
+
+    def __init__(self, path: Path, enabled: bool, keep_until_step: int | None) -> None:
+        self.path = path
+        self.enabled = enabled
+        if enabled and keep_until_step is not None and path.exists():
+            kept = [
+                line for line in path.read_text().splitlines() if json.loads(line).get("step", 0) <= keep_until_step
+            ]
+            path.write_text("".join(k + "\n" for k in kept))
+        elif enabled and keep_until_step is None and path.exists():
+            path.unlink()
+
+    def write(self, rec: dict[str, Any]) -> None:
+        if self.enabled:
+            with open(self.path, "a", encoding="utf-8") as fh:
+                fh.write(json.dumps(rec) + "\n")
+
+
+def train(
+    cfg: RunConfig,
+    run_dir: str | os.PathLike,
+    bags: list[str] | None = None,
+    resume: bool = False,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
+    stop_after_epochs: int | None = None,
+) -> TrainResult:
+    """Run (or resume) one training stage as configured.
+
+    Args:
+        cfg: the recipe. run_dir: results folder (created). bags: training bags replacing ``cfg.data.bags``.
+        resume: continue from ``run_dir/checkpoint.safetensors`` (a finished run returns at once).
+        on_step: called on rank 0 after every step with that step's metrics (the CLI's progress bar).
+        stop_after_epochs: return after this many epochs of this call (the schedule still spans all epochs).
+    """
+    device = resolve_device(cfg.train.device)
+    dd = _init_dist(device)
+    run = Path(run_dir)
+    if bags:
+        cfg = cfg.with_overrides([f"data.bags={json.dumps([os.path.abspath(b) for b in bags])}"])
+    if not cfg.data.bags:
+        raise ConfigError("no training bags: set data.bags in the recipe or pass --bags")
+    tc = cfg.train
+    if cfg.aux.enabled and tc.stage != "student":
+        raise ConfigError("aux.enabled needs train.stage: student")
+    if cfg.aux.enabled and not tc.teacher:
+        raise ConfigError("the auxiliary objective needs train.teacher (a teacher run directory or checkpoint)")
+    if tc.batch_size % dd.world:
+        raise ConfigError(f"train.batch_size {tc.batch_size} is not divisible by {dd.world} ranks")
+    ckpt_path = run / CHECKPOINT
+    if not resume and ckpt_path.exists():  # checked on every rank (shared file system), so no rank waits alone
+        raise ConfigError(f"{run} already holds a run; pass --resume to continue it or pick another --out")
+    if dd.main:
+        run.mkdir(parents=True, exist_ok=True)
+        if not (resume and ckpt_path.exists()):  # a resumed run keeps the files it started with (checked below)
+            (run / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+            (run / "git.json").write_text(json.dumps(git_description(), indent=1) + "\n")
+    cache_dir = cfg.data.cache_dir and resolve_path(cfg, cfg.data.cache_dir) or str(run / "cache")
+
+    # data: rank 0 builds (plain cache, augmented copies), the others wait and open
+    for phase in ("build", "open"):
+        if (phase == "build") == dd.main:
+            plain = open_cache(cfg, cfg.data.bags, cache_dir, build=dd.main)
+            val_cache = open_cache(cfg, cfg.data.val_bags, cache_dir, build=dd.main) if cfg.data.val_bags else None
+            cache = plain
+            if cfg.augment.enabled and cfg.augment.copies > 0:
+                cache = FrameCache(plain.bags + augmented_parts(cfg, cache_dir))
+        if phase == "build" and dd.world > 1:
+            dist.barrier()
+    windows, _ = window_indices(cache)
+    if windows.shape[0] < tc.batch_size:
+        raise CacheError(f"{windows.shape[0]} training windows; need at least batch_size = {tc.batch_size}")
+    t_all, q_all = frame_poses(cache, cfg.data.pose_frame)
+    stats = PoseStats.from_translations(frame_poses(plain, cfg.data.pose_frame)[0])  # statistics of the real poses
+
+    # model
+    torch.manual_seed(tc.seed)
+    mcfg = model_config_from(cfg)
+    model = build_model(mcfg).to(device)
+    model.pose_stats = stats
+    torch.manual_seed(_mix(tc.seed, 1, dd.rank))  # dropout / drop-path stream of this rank (DDP syncs the init)
+    poses_norm = torch.from_numpy(stats.encode(t_all, q_all).astype(np.float32))  # (N, 6)
+    t_centred = torch.from_numpy((t_all - np.asarray(stats.mean)).astype(np.float32))  # metres, float32-safe
+    q_t = torch.from_numpy(q_all.astype(np.float32))
+
+    aux = None
+    tf: TeacherFeatures | None = None
+    if cfg.aux.enabled:
+        if dd.main:
+            tf = teacher_features(resolve_path(cfg, tc.teacher), cache, np.unique(windows), device=device)
+        if dd.world > 1:
+            dist.barrier()
+        if not dd.main:
+            tf = teacher_features(resolve_path(cfg, tc.teacher), cache, np.unique(windows), device=device)
+        a = cfg.aux
+        aux = AuxiliaryObjective(
+            model.feature_dim,
+            tf.features.shape[1],
+            a.lambda1,
+            a.lambda2,
+            a.mask_form,
+            a.sinkhorn_eps,
+            a.sinkhorn_iters,
+            a.pose_scale_m,
+            a.pose_scale_deg,
+            a.unrolled,
+        )
+    if aux is not None:
+        aux.to(device)
+    module = TrainModule(model, aux)
+    net: nn.Module = module
+    if dd.world > 1:
+        net = nn.parallel.DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
+
+    steps_per_epoch = windows.shape[0] // tc.batch_size
+    if tc.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, tc.max_steps_per_epoch)
+    total_steps = steps_per_epoch * tc.epochs
+    opt = build_adamw([module], tc.lr, tc.weight_decay, tc.binary_weight_decay, tuple(tc.betas))
+    sched = WarmupCosine(opt, total_steps, int(round(tc.warmup_epochs * steps_per_epoch)), tc.min_lr_ratio)
+    stop_epoch = stop_epoch_for(tc.epochs, cfg.aux.stop_fraction)
+
+    model_config = model_info_for(cfg, plain, mcfg, stats, tf.ident if tf is not None else None).to_dict()
+
+    start_epoch, global_step, best = 0, 0, math.inf
+    if resume and ckpt_path.exists():
+        ck = load_checkpoint(ckpt_path)
+        changed = _config_diff(ck.config, cfg.to_dict())
+        if changed:
+            raise ConfigError(f"{run} was started with another recipe; changed values: {changed}")
+        model.load_state_dict(ck.model)
+        if aux is not None:
+            aux.load_state_dict(ck.aux)
+        opt.load_state_dict(ck.optimizer)
+        sched.load_state_dict(ck.scheduler)
+        restore_rng(ck.rng)
+        own = ck.rng.get("gen", {}).get(f"torch_rank{dd.rank}")
+        if own is not None:  # every rank continues its own dropout stream
+            torch.set_rng_state(own)
+        start_epoch = int(ck.progress["epochs_done"])
+        global_step = int(ck.progress["global_step"])
+        best = float(ck.progress.get("best_val_t_m") or math.inf)
+    metrics = _Metrics(run / METRICS, dd.main, global_step if resume else None)
+
+    sampler = torch.utils.data.DistributedSampler(
+        range(windows.shape[0]), num_replicas=dd.world, rank=dd.rank, shuffle=True, seed=tc.seed, drop_last=True
+    )
+    per_rank = tc.batch_size // dd.world
+    last: dict[str, Any] = {}
+    epochs_this_call = 0
+    for epoch in range(start_epoch, tc.epochs):
+        if stop_after_epochs is not None and epochs_this_call >= stop_after_epochs:
+            break
+        module.train()
+        sampler.set_epoch(epoch)
+        order = np.fromiter(iter(sampler), dtype=np.int64)
+        gate = 1.0 if aux_active(epoch, stop_epoch) else 0.0
+        sums: dict[str, float] = {}
+        t_epoch = time.perf_counter()
+        for step in range(steps_per_epoch):
+            t0 = time.perf_counter()
+            wid = order[step * per_rank : (step + 1) * per_rank]
+            frames = windows[wid]  # (b, 3) global frame indices
+            uniq, inverse = np.unique(frames, return_inverse=True)
+            images = torch.from_numpy(cache.images(uniq)).to(device, non_blocking=True)
+            inv = torch.from_numpy(inverse.reshape(frames.shape).astype(np.int64)).to(device)
+            tt, noise = (x.to(device) for x in window_noise(tc.seed, epoch, wid, model.schedule.timesteps))
+            kwargs: dict[str, Any] = {}
+            if tf is not None:
+                u = torch.from_numpy(uniq)
+                kwargs = {
+                    "z_star": torch.from_numpy(tf.features[uniq]).to(device),
+                    "t_frames": t_centred[u].to(device),
+                    "q_frames": q_t[u].to(device),
+                    "aux_gate": gate,
+                }
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.bf16):
+                out = net(images, inv, poses_norm[torch.from_numpy(frames)].to(device), tt, noise, **kwargs)
+            opt.zero_grad(set_to_none=True)
+            out["total"].backward()
+            grad_norm = (
+                torch.nn.utils.clip_grad_norm_(module.parameters(), tc.grad_clip)
+                if tc.grad_clip > 0
+                else (torch.tensor(float("nan")))
+            )
+            opt.step()
+            sched.step()
+            global_step += 1
+            dt = time.perf_counter() - t0
+            rec: dict[str, Any] = {"kind": "step", "epoch": epoch, "step": global_step}
+            for k, v in out.items():
+                if k != "aux_total":
+                    rec[k] = _float(v)
+            if aux is not None:
+                g_loc = module.grad_norms.get("loc")
+                g_aux = module.grad_norms.get("aux")
+                rec["aux_grad_ratio"] = (
+                    _float(g_aux) / max(_float(g_loc), 1e-30) if g_loc is not None and (g_aux is not None) else 0.0
+                )
+                rec["aux_active"] = bool(gate)
+            rec["grad_norm"] = _float(grad_norm)
+            rec["lr"] = opt.param_groups[0]["lr"]
+            rec["windows_per_s"] = tc.batch_size / dt
+            rec["unique_frames"] = int(uniq.size)
+            for k, v in rec.items():
+                if isinstance(v, float):
+                    sums[k] = sums.get(k, 0.0) + v
+            if dd.main and (global_step % max(tc.log_every, 1) == 0):
+                metrics.write(rec)
+            if dd.main and on_step is not None:
+                on_step(rec)
+        ep: dict[str, Any] = {"kind": "epoch", "epoch": epoch, "step": global_step}
+        ep.update({f"train_{k}": v / steps_per_epoch for k, v in sums.items() if k not in ("lr",)})
+        ep["epoch_time_s"] = time.perf_counter() - t_epoch
+        ep["lr"] = opt.param_groups[0]["lr"]
+        if val_cache is not None and tc.val_every and ((epoch + 1) % tc.val_every == 0 or epoch + 1 == tc.epochs):
+            ep.update(validate(module.model, val_cache, cfg, tc.seed))
+        improved = "val_mean_t_m" in ep and ep["val_mean_t_m"] < best
+        if improved:
+            best = ep["val_mean_t_m"]
+        ep["best_val_t_m"] = best if math.isfinite(best) else None
+        rank_states = _gather_rng_states(dd, device)
+        if dd.main:
+            metrics.write(ep)
+            rng = capture_rng()
+            rng["gen"].update({f"torch_rank{r}": st for r, st in enumerate(rank_states)})
+            ck = Checkpoint(
+                model=module.model.state_dict(),
+                config=cfg.to_dict(),
+                model_config=model_config,
+                aux=aux.state_dict() if aux is not None else {},
+                optimizer=opt.state_dict(),
+                scheduler=sched.state_dict(),
+                rng=rng,
+                progress={
+                    "epochs_done": epoch + 1,
+                    "global_step": global_step,
+                    "best_val_t_m": best if math.isfinite(best) else None,
+                },
+                git=git_description(),
+            )
+            save_checkpoint(ckpt_path, ck)
+            if improved:
+                save_checkpoint(run / BEST, ck)
+        if dd.world > 1:
+            dist.barrier()
+        last = ep
+        epochs_this_call += 1
+    done = start_epoch + epochs_this_call
+    return TrainResult(run, done, global_step, best if math.isfinite(best) else None, last)
+
+
+def _gather_rng_states(dd: _Dist, device: torch.device) -> list[torch.Tensor]:
+    """The global torch CPU RNG state of every rank (rank order), gathered to all ranks."""
+    state = torch.get_rng_state()
+    if dd.world == 1:
+        return [state]
+    comm_dev = device if device.type == "cuda" else torch.device("cpu")
+    local = state.to(comm_dev)
+    out = [torch.empty_like(local) for _ in range(dd.world)]
+    dist.all_gather(out, local)
+    return [o.cpu() for o in out]
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Dotted names whose values differ between two config dicts."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _config_diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}: {va!r} -> {vb!r}")
+    return out
+
+
+@torch.no_grad()
+def validate(model: Localizer, cache: FrameCache, cfg: RunConfig, seed: int) -> dict[str, float]:
+    """Validation loss (fixed per-window noise) and K=1 errors of the newest frames of up to
+    ``eval.batch_size * 8`` evenly spaced windows (each frame encoded once)."""
+    from biloc_core.evaluate import decode_windows, encode_frames, errors
+
+    was_training = model.training
+    model.eval()
+    windows, _ = window_indices(cache)
+    if windows.shape[0] == 0:
+        return {}
+    n_max = max(cfg.eval.batch_size * 8, 1)
+    sel = np.linspace(0, windows.shape[0] - 1, min(n_max, windows.shape[0])).round().astype(np.int64)
+    win = windows[sel]
+    uniq, inverse = np.unique(win, return_inverse=True)
+    device = next(model.parameters()).device
+    feats = encode_frames(
+        lambda x: model.encode(x.to(device)), lambda idx: cache.images(uniq[idx]), uniq.size, cfg.eval.batch_size
+    )
+    local = inverse.reshape(win.shape)
+    t_all, q_all = frame_poses(cache, cfg.data.pose_frame)
+    stats = model.pose_stats
+    assert stats is not None
+    poses = torch.from_numpy(stats.encode(t_all[win], q_all[win]).astype(np.float32)).to(device)
+    tt, noise = (x.to(device) for x in window_noise(seed, -1, sel, model.schedule.timesteps))
+    loss = localization_loss(model, feats[torch.from_numpy(local).to(device)], poses, tt, noise)
+    hyp = decode_windows(lambda f, k, g: model.decode(f, k=k, generator=g), feats, local, 1, cfg.eval.batch_size, seed)
+    t_hat, q_hat = model.denormalize_poses(hyp[:, 0])
+    te, re = errors(t_hat, q_hat, t_all[win[:, -1]], q_all[win[:, -1]])
+    model.train(was_training)
+    return {
+        "val_loss": float(loss["loss"]),
+        "val_mean_t_m": float(te.mean()),
+        "val_mean_r_deg": float(re.mean()),
+        "val_median_t_m": float(np.median(te)),
+        "val_windows": int(win.shape[0]),
+    }

@@ -1,0 +1,65 @@
+# sim-town `standard` on this 2-core CPU: the paper's recipe scaled down (the CPU recipe).
+#
+#   biloc simulate --preset standard --out data/simtown-standard        # bags + splits.yaml (never committed)
+#   biloc train --config config/simtown.yaml --out runs/sim_teacher      # the real-valued teacher
+#   biloc train --config config/simtown.yaml --out runs/sim_bhvit \
+#       --set train.stage=student --set model.preset=bhvit-t --set model.overrides={}
+#   biloc train --config config/simtown.yaml --out runs/sim_biloc \
+#       --set train.stage=student --set model.preset=biloc-t --set model.overrides={} \
+#       --set aux.enabled=true --set train.teacher=runs/sim_teacher
+#   biloc evaluate --model runs/sim_biloc --bags data/simtown-standard/test_0{0,1,2,3} --out eval/sim_biloc
+#
+# How and why it is scaled down (paper: batch 50, 200 epochs of ~100k-157k frames, ViT-S-sized models, one GPU):
+# - models: the CPU-scale presets (`<name>-t`: every width x 1/8, every depth x 1/2, the same factors for all
+#   presets so relative costs stay as in Table 1). The teacher's full-resolution ConvStem dominates its cost on a
+#   CPU (diffloc-t: 1.2 windows/s against 3.1 windows/s with the patch stem, docs/BENCHMARKS.md), so the sim-town
+#   teacher uses the patch stem (`model.overrides` below; students reset it with --set model.overrides={}).
+# - data: sim-town standard holds ~2,000 training frames (4 drives, every 4th sweep: 0.4 s apart), 50-80x fewer
+#   than Oxford/NCLT, so one epoch is ~125 steps of 16 windows instead of ~2,000 steps of 50.
+# - batch 16 instead of 50: on a small data set a smaller batch gives more optimizer steps per epoch; the learning
+#   rate (1e-3), AdamW, warm-up then cosine per iteration, clipping at 1.0 are the paper's.
+# - epochs 20 instead of 200 (warm-up 1 instead of 5), so that a binary student (bhvit-t: ~15 windows/s fp32, one
+#   thread, shared machine) runs ~20 x 2,000 / 15 s ~ 45 min plus validation, inside the ~90 min a session allows;
+#   the auxiliary gradient stops at the same 40 % of training (epoch 8 of 20, the paper's 80 of 200).
+#   The teacher at ~3 windows/s needs ~11 min per epoch: give it --set train.epochs=8 (or two sessions with
+#   --resume) - the experiment script sizes this; every run resumes after a kill.
+# - fp32: bf16 autocast is SLOWER on this CPU (no AVX-512 BF16 / AMX): 0.4-0.6x (docs/BENCHMARKS.md).
+# - validation on the two validation drives (another drive seed), never on the test drives.
+name: simtown
+data:
+  bags: [../data/simtown-standard/train_00, ../data/simtown-standard/train_01,
+         ../data/simtown-standard/train_02, ../data/simtown-standard/train_03]
+  val_bags: [../data/simtown-standard/val_00, ../data/simtown-standard/val_01]
+  cloud_topic: /velodyne_points
+  pose_topic: /ground_truth
+  sensor: hdl32e                     # sim-town ray-casts an HDL-32E: ring rows
+  pose_frame: base_link
+model:
+  preset: diffloc-t
+  overrides:
+    backbone: {kwargs: {stem: patch}}
+  ddim_steps: 10
+  hypotheses: 1
+train:
+  stage: teacher
+  epochs: 20
+  warmup_epochs: 1
+  batch_size: 16
+  lr: 0.001
+  weight_decay: 0.01
+  binary_weight_decay: 0.0
+  grad_clip: 1.0
+  bf16: false
+  seed: 0
+  val_every: 1
+aux:
+  lambda1: 0.8
+  lambda2: 0.05
+  stop_fraction: 0.4
+augment:
+  enabled: false                     # see docs/objectives.md: copies are made at cache build when enabled
+  copies: 1
+  label_mode: consistent
+eval:
+  hypotheses: 1
+  batch_size: 32

@@ -1,0 +1,82 @@
+"""Diffusion schedule, forward process and DDIM sampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from biloc_core.diffusion import DiffusionConfig, DiffusionSchedule, ddim_timesteps
+from biloc_core.errors import ConfigError
+
+
+def test_schedule_values_match_numpy() -> None:
+    s = DiffusionSchedule()
+    betas = np.linspace(1e-4, 0.1, 100)
+    abar = np.cumprod(1.0 - betas)
+    np.testing.assert_allclose(s.betas.numpy(), betas, rtol=1e-6)
+    np.testing.assert_allclose(s.alpha_bar.numpy(), abar, rtol=1e-5)
+    assert s.alpha_bar[-1].item() == pytest.approx(abar[-1], rel=1e-4)
+    assert abar[-1] < 1e-2  # x_T is nearly pure noise
+
+
+def test_ddim_timesteps_as_diffloc_spaces_them() -> None:
+    assert ddim_timesteps(100, 10) == [99, 89, 79, 69, 59, 49, 39, 29, 19, 9]
+    t15 = ddim_timesteps(100, 15)
+    assert len(t15) == 15 and t15[0] == 99 and t15 == sorted(t15, reverse=True) and t15[-1] >= 0
+    assert ddim_timesteps(100, 100) == list(range(99, -1, -1))
+    with pytest.raises(ConfigError, match="DDIM steps"):
+        ddim_timesteps(100, 0)
+
+
+def test_q_sample_formula() -> None:
+    s = DiffusionSchedule()
+    x0 = torch.randn(4, 3, 6)
+    eps = torch.randn(4, 3, 6)
+    t = torch.tensor([0, 10, 50, 99])
+    xt = s.q_sample(x0, t, eps)
+    a = s.alpha_bar[t].reshape(4, 1, 1)
+    torch.testing.assert_close(xt, a.sqrt() * x0 + (1 - a).sqrt() * eps)
+    torch.testing.assert_close(s.predict_x0(xt, t, eps), x0, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("steps", [10, 15, 1])
+def test_ddim_oracle_returns_x0(steps: int) -> None:
+    """x_T from a known x0 by the forward process, denoised with the true noise, returns x0."""
+    s = DiffusionSchedule()
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.randn(5, 3, 6, generator=g) * 2.0
+    eps = torch.randn(5, 3, 6, generator=g)
+    x_t = s.q_sample(x0, torch.full((5,), ddim_timesteps(100, steps)[0]), eps)
+    calls: list[int] = []
+
+    def oracle(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        calls.append(int(t[0]))
+        return eps
+
+    out = s.ddim_sample(oracle, x_t, steps)
+    assert calls == ddim_timesteps(100, steps)  # every call is used, no wasted last step
+    assert (out - x0).abs().max().item() < 1e-5
+
+
+def test_ddim_uses_last_prediction() -> None:
+    """The result is the LAST call's x0 estimate (DiffLoc returned the previous one)."""
+    s = DiffusionSchedule()
+    x = torch.zeros(1, 3, 6)
+
+    def fn(xt: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return torch.full_like(xt, 1.0 if int(t[0]) == 9 else 0.0)
+
+    out = s.ddim_sample(fn, x, 10)
+    a = s.alpha_bar[9]
+    # all earlier steps keep x = 0; the last maps x_9 = 0 with eps = 1 to -sqrt(1-a)/sqrt(a)
+    torch.testing.assert_close(out, torch.full_like(x, float(-(1 - a).sqrt() / a.sqrt())))
+
+
+def test_config_validation_and_round_trip() -> None:
+    c = DiffusionConfig(ddim_steps=15, hypotheses=4)
+    assert DiffusionConfig.from_dict(c.to_dict()) == c
+    with pytest.raises(ConfigError, match="ddim_steps"):
+        DiffusionConfig(ddim_steps=101)
+    with pytest.raises(ConfigError, match="betas"):
+        DiffusionConfig(beta_start=0.2, beta_end=0.1)
