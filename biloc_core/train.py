@@ -110,15 +110,17 @@ def frame_poses(cache: FrameCache, pose_frame: str) -> tuple[np.ndarray, np.ndar
     return np.concatenate(ts), np.concatenate(qs)
 
 
-def open_cache(cfg: RunConfig, bags: list[str], cache_dir: str, build: bool) -> FrameCache:
-    """Build (when ``build``) and open the cache of ``bags`` in order."""
+def open_cache(
+    cfg: RunConfig, bags: list[str], cache_dir: str, build: bool, progress: Callable[[int], None] | None = None
+) -> FrameCache:
+    """Build (when ``build``) and open the cache of ``bags`` in order; ``progress`` gets the clouds read."""
     settings = cache_settings_from(cfg)
     paths = [resolve_path(cfg, b) for b in bags]
     missing = [p for p in paths if not os.path.exists(p)]
     if missing:
         raise CacheError(f"bags not found: {missing}")
     if build:
-        build_cache(paths, cache_dir, settings)
+        build_cache(paths, cache_dir, settings, progress)
     return FrameCache.open(cache_dir, paths, settings)
 
 
@@ -498,6 +500,7 @@ def train(
     resume: bool = False,
     on_step: Callable[[dict[str, Any]], None] | None = None,
     stop_after_epochs: int | None = None,
+    on_cache: Callable[[int], None] | None = None,
 ) -> TrainResult:
     """Run (or resume) one training stage as configured.
 
@@ -506,6 +509,7 @@ def train(
         resume: continue from ``run_dir/checkpoint.safetensors`` (a finished run returns at once).
         on_step: called on rank 0 after every step with that step's metrics (the CLI's progress bar).
         stop_after_epochs: return after this many epochs of this call (the schedule still spans all epochs).
+        on_cache: called with the number of clouds read while the frame cache is built (a progress bar).
     """
     device = resolve_device(cfg.train.device)
     dd = _init_dist(device)
@@ -534,8 +538,12 @@ def train(
     # data: rank 0 builds (plain cache, augmented copies), the others wait and open
     for phase in ("build", "open"):
         if (phase == "build") == dd.main:
-            plain = open_cache(cfg, cfg.data.bags, cache_dir, build=dd.main)
-            val_cache = open_cache(cfg, cfg.data.val_bags, cache_dir, build=dd.main) if cfg.data.val_bags else None
+            plain = open_cache(cfg, cfg.data.bags, cache_dir, build=dd.main, progress=on_cache)
+            val_cache = (
+                open_cache(cfg, cfg.data.val_bags, cache_dir, build=dd.main, progress=on_cache)
+                if cfg.data.val_bags
+                else None
+            )
             cache = plain
             if cfg.augment.enabled and cfg.augment.copies > 0:
                 cache = FrameCache(plain.bags + augmented_parts(cfg, cache_dir))

@@ -60,11 +60,19 @@ def run(args: argparse.Namespace) -> int:
             post["aux/loc"] = f"{rec['aux_grad_ratio']:.2f}"
         bar.set_postfix(post)
 
+    cache_bar = tqdm(desc="frame cache", unit="scan", dynamic_ncols=True, disable=args.no_progress)
     try:
         res = train(
-            cfg, args.out, bags=args.bags, resume=args.resume, on_step=on_step, stop_after_epochs=args.epochs_now
+            cfg,
+            args.out,
+            bags=args.bags,
+            resume=args.resume,
+            on_step=on_step,
+            stop_after_epochs=args.epochs_now,
+            on_cache=cache_bar.update,
         )
     finally:
+        cache_bar.close()
         if bar is not None:
             bar.close()
     best = f", best validation position error {res.best_val_t_m:.2f} m" if res.best_val_t_m is not None else ""
