@@ -189,6 +189,9 @@ def decision_flips(train_model: nn.Module, deploy_model: nn.Module, run: Callabl
 
             def dh(mod: nn.Module, inputs: tuple[Any, ...], _out: Any, name: str = name) -> None:
                 x = inputs[0]
+                border = getattr(mod, "known_border", None)
+                if border is not None and mod.offset is None:  # put back the zero border the training conv saw
+                    x = torch.nn.functional.pad(x, (border[1], border[1], border[0], border[0]))
                 if mod.offset is not None:
                     shape = [1] * x.dim()
                     shape[-1 if isinstance(mod, KernelLinear) else 1] = -1

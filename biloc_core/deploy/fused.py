@@ -1,22 +1,26 @@
-"""Runtime fusion of the deploy model: fewer, larger torch ops around the C kernels, same function.
+"""Runtime fusion of the deploy model: fewer, larger ops around the C kernels, the same function.
 
 :func:`fuse_runtime` rewrites a deploy runtime in memory (after :func:`~biloc_core.deploy.layers.convert_binary_layers`
-and :func:`~biloc_core.deploy.layers.fold_batchnorms`, once the weights are in place). It changes no
-parameter or buffer, so the state dict and the file format stay what they were; every kernel module is still called
-as a module (cost hooks and decision hooks see every binary layer). What it does, each exact up to float rounding:
+and :func:`~biloc_core.deploy.layers.fold_batchnorms`, once the weights are in place). It changes no parameter or
+buffer, so the state dict and the file format stay what they were, and every kernel module is still called as a
+module (cost hooks and decision hooks see every binary layer). Module classes are swapped for subclasses with a
+leaner ``forward``; what they do:
 
-- a folded token BatchNorm right after a kernel linear (``norm(linear(x))`` in BinarySelfAttention, the binary output
-  projection and the binary MLP) moves into the kernel's output transform: ``scale' = rho * s``,
-  ``bias' = b * s + t``; that norm then passes its input through. (One rounding less than the two-step form.)
-- every other folded token BatchNorm runs as one broadcast ``x * s + t`` on the channel (last) axis, without the
-  reshapes of :class:`~biloc_core.binary.layers.TokenNorm`.
-- RPReLU runs as ``prelu(x - gamma) + zeta`` with torch's PReLU kernel (bit-equal to the training form).
+- the real-valued chain after a kernel linear, ``RPReLU(norm(linear(x)) + residual)`` (Q / K / V and the context
+  of binary attention, the output projection, both MLP layers), and BHViT's MSGDC ``sum_d RPReLU(conv_d(b))`` run
+  as ONE C pass each (:func:`biloc_core.kernels.rprelu`): the folded BatchNorm ``x * s + t``, the residual add (the
+  MLP's channel repeat read in place), RPReLU and the running sum, op by op as torch does them: bit-equal.
+- every other folded token BatchNorm is one broadcast ``x * s + t`` on the channel (last) axis (no reshapes);
+  any RPReLU left is ``prelu(x - gamma) + zeta`` (torch's PReLU kernel, bit-equal to ``where``).
 - the Q / K / V sign binarizers of binary attention become ``x - beta``: their only consumers are the Q K^T and A V
-  kernels, which pack the sign of their float input (bit = value < 0, sign(0) = +1, the training rule).
-- BHViT's shift branches (four rolls + LayerScales per block) run as one circular depthwise conv along azimuth
-  (:class:`_DepthwiseShifts`; weights built from the LayerScale values when :func:`fuse_runtime` runs).
-- BHViT's MSGDC: the shared threshold binarizer runs as one ``where``; its convs are told the zero border its
-  padding adds (``d`` rows), so they crop it without scanning the input for zeros.
+  kernels, which pack the sign of their float input (bit = value < 0, sign(0) = +1, the training rule); the
+  attention quantizer hands its integer levels straight to the A V kernel.
+- BHViT's shift branches (four rolls + LayerScales per block) are one circular depthwise conv along azimuth
+  (weights built from the LayerScale values when :func:`fuse_runtime` runs): equal up to the rounding of the sum.
+- BHViT's MSGDC block runs on channel-last tokens end to end: the shared sign binarizer is one ``where``, the
+  circular azimuth padding one concatenation, the elevation zero padding the conv kernel's own (``known_border``),
+  the convs read the channels-last buffer in place (the kernels' NHWC layout); the MLP's group means are a GEMV.
+Dropout is skipped (the deploy runtime is eval-only).
 """
 
 from __future__ import annotations
@@ -43,13 +47,6 @@ class _ChannelLastAffine(TokenNorm):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         fb = self.norm
         return x * fb.scale + fb.shift
-
-
-class _PassThrough(TokenNorm):
-    """A token norm whose affine now lives in the output transform of the kernel linear before it."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x
 
 
 class _FastRPReLU(RPReLU):
@@ -118,8 +115,16 @@ class _DepthwiseShifts(ShiftBranches):
         return y.permute(0, 2, 3, 1).reshape(b, tokens, c)
 
 
-def _act(act: nn.Module, y: torch.Tensor, res: torch.Tensor | None = None, into: torch.Tensor | None = None):
-    """``act(y + res)`` (res None: ``act(y)``; ``into`` given: ``into += act(...)``) for a channel-last RPReLU.
+def _act(
+    act: RPReLU,
+    y: torch.Tensor,
+    res: torch.Tensor | None = None,
+    into: torch.Tensor | None = None,
+    norm: TokenNorm | None = None,
+) -> torch.Tensor:
+    """RPReLU ``act`` of ``norm(y) + res`` over the LAST axis of ``y`` (whatever the module's ``channel_dim``: the
+    caller passes channel-last tensors); norm None: of ``y + res``; res None: no residual; ``into`` given:
+    ``into += act(...)``. ``norm`` is a folded token BatchNorm.
 
     With a fused RPReLU the residual add and the activation run as one C pass (:func:`biloc_core.kernels.rprelu`,
     bit-equal to the torch op sequence), written in place into ``y`` (a fresh tensor the caller owns) or added into
@@ -127,59 +132,64 @@ def _act(act: nn.Module, y: torch.Tensor, res: torch.Tensor | None = None, into:
     """
     arrays = getattr(act, "_arrays", None)
     c = y.shape[-1]
-    if arrays is None or act.channel_dim not in (-1, y.dim() - 1) or y.dtype != torch.float32:
-        t = act(y if res is None else (y.view(*y.shape[:-1], -1, res.shape[-1]) + res.unsqueeze(-2)).view(y.shape))
+    affine = None if norm is None else getattr(norm, "_arrays", None)
+    if arrays is None or y.dtype != torch.float32 or (norm is not None and affine is None):  # the ops in torch
+        t = y if norm is None else norm(y)
+        t = t if res is None else (t.view(*t.shape[:-1], -1, res.shape[-1]) + res.unsqueeze(-2)).view(t.shape)
+        u = t - act.gamma
+        t = torch.where(u >= 0, u, act.slope * u) + act.zeta
         return t if into is None else into.add_(t)
     y2 = y.reshape(-1, c)
     if not y2.is_contiguous():
         y2 = y2.contiguous()
     r2 = None if res is None else res.reshape(y2.shape[0], -1).contiguous().numpy()
     out = y2 if into is None else into.reshape(-1, c)
-    K.rprelu(y2.numpy(), *arrays, res=r2, out=out.numpy(), accumulate=into is not None)
+    K.rprelu(y2.numpy(), *arrays, res=r2, out=out.numpy(), accumulate=into is not None, affine=affine)
     return out.view(y.shape) if into is None else into
 
 
 class _FusedSelfAttention(BinarySelfAttention):
     """Binary self-attention (no K/V reduction, quantized attention, kernel products) with the folded parts skipped.
 
-    Same computation as :meth:`BinarySelfAttention.forward`: the norms after Q / K / V are folded into the kernels
-    (not called), the sign binarizers are thresholds packed by the kernels, eval-mode dropout is skipped, and the
-    attention quantizer hands its integer levels straight to the A V kernel (``levels * scale`` is what the
-    training model multiplies; the kernel multiplies the levels and scales the integer result once).
+    Same computation as :meth:`BinarySelfAttention.forward`: ``RPReLU(norm(linear(x)) + x)`` of Q / K / V and the
+    context's ``RPReLU(norm(P V) + q + k + v)`` are one C pass each, the sign binarizers are thresholds packed by the
+    kernels, eval-mode dropout is skipped, and the attention quantizer hands its integer levels straight to the
+    A V kernel (the training model multiplies ``levels * scale``; the kernel multiplies the levels and scales the
+    integer result once).
     """
 
     def forward(self, x: torch.Tensor, hw: tuple[int, int] | None = None) -> torch.Tensor:
         b, n, d = x.shape
         h, dh = self.num_heads, self.head_dim
-        q = _act(self.act_q, self.query(x), x)
-        k = _act(self.act_k, self.key(x), x)
-        v = _act(self.act_v, self.value(x), x)
+        q = _act(self.act_q, self.query(x), x, norm=self.norm_q)
+        k = _act(self.act_k, self.key(x), x, norm=self.norm_k)
+        v = _act(self.act_v, self.value(x), x, norm=self.norm_v)
         qh = (q - self.bin_q.beta).view(b, n, h, dh).transpose(1, 2)
         kh = (k - self.bin_k.beta).view(b, n, h, dh).transpose(1, 2)
         vh = (v - self.bin_v.beta).view(b, n, h, dh).transpose(1, 2)
         scores = self.qk_matmul(qh, kh.transpose(-1, -2)) / math.sqrt(dh)
         levels = self.attn_quantizer.levels(torch.softmax(scores, dim=-1))
         context = self.av_matmul(levels, vh).transpose(1, 2).reshape(b, n, d)
-        return _act(self.act_c, self.norm_c(context) + q + k, v)
+        return _act(self.act_c, self.norm_c(context) + q + k, v)  # ((norm(c) + q) + k) + v as in training
 
 
 class _FusedMLP(BinaryMLP):
-    """The binary MLP with both norms folded into its kernels and the channel repeat done by broadcasting:
-    ``h = act1(fc1(x) + repeat_r(x))`` as ``(fc1(x).view(..., r, D) + x[..., None, :]).view(..., r D)``; the group
-    means of ``h`` as a product with a (r,) vector of 1 / r (same values up to the rounding of the sum order)."""
+    """The binary MLP with ``act(norm(fc(.)) + residual)`` as one C pass per layer (the channel repeat of x read in
+    place) and the group means of ``h`` as a product with a (r,) vector of 1 / r (same values up to the rounding of
+    the sum order)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead, d, r = x.shape[:-1], self.dim, self.ratio
-        h = _act(self.act1, self.fc1(x), x)  # fc1(x) + x repeated r times along the channels
+        h = _act(self.act1, self.fc1(x), x, norm=self.norm1)  # norm1(fc1(x)) + x repeated r times
         pooled = torch.matmul(h.view(*lead, d, r), self._mean_weights)  # means of r channels: a GEMV, 3x mean()
-        return self.layerscale(_act(self.act2, self.fc2(h), pooled))
+        return self.layerscale(_act(self.act2, self.fc2(h), pooled, norm=self.norm2))
 
 
 class _FusedProjection(BinaryProjection):
-    """The binary output projection with its norm folded into the kernel (eval-mode dropout skipped)."""
+    """The binary output projection with ``act(norm(dense(x)) + x)`` as one C pass (eval-mode dropout skipped)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.layerscale(_act(self.act, self.dense(x), x))
+        return self.layerscale(_act(self.act, self.dense(x), x, norm=self.norm))
 
 
 class _FusedMSGDCBlock(MSGDCBlock):
@@ -213,15 +223,6 @@ def _is_folded_bn(norm: nn.Module) -> bool:
     return isinstance(norm, TokenNorm) and norm.kind == "bn" and isinstance(norm.norm, FoldedBatchNorm)
 
 
-def _fold_pair(linear: nn.Module, norm: nn.Module) -> bool:
-    """Moves the folded BatchNorm ``norm`` into the output transform of the kernel linear before it."""
-    if not isinstance(linear, KernelLinear) or not _is_folded_bn(norm) or type(norm) is _PassThrough:
-        return False
-    linear.fold_output_affine(norm.norm.scale, norm.norm.shift)
-    norm.__class__ = _PassThrough
-    return True
-
-
 def _msgdc_fusable(block: MSGDCBlock) -> bool:
     mixer = block.mixer
     return (
@@ -241,41 +242,33 @@ def _msgdc_fusable(block: MSGDCBlock) -> bool:
     )
 
 
+def _acts_ok(*acts: nn.Module) -> bool:
+    return all(type(a) in (RPReLU, _FastRPReLU) for a in acts)
+
+
 def fuse_runtime(model: nn.Module) -> nn.Module:
     """Applies the runtime fusions of the module docstring to ``model`` in place and returns it. Idempotent."""
-
     for m in list(model.modules()):
-        if isinstance(m, BinarySelfAttention):
-            for lin, norm in (("query", "norm_q"), ("key", "norm_k"), ("value", "norm_v"), ("reduction", "norm_r")):
-                if hasattr(m, lin):
-                    _fold_pair(getattr(m, lin), getattr(m, norm))
-            for name in ("bin_q", "bin_k", "bin_v"):
-                b = getattr(m, name)
-                if isinstance(b, BinaryActivation):
-                    b.__class__ = _KernelThreshold
-            folded = all(type(getattr(m, nm)) is _PassThrough for nm in ("norm_q", "norm_k", "norm_v"))
-            thresholds = all(type(getattr(m, nm)) is _KernelThreshold for nm in ("bin_q", "bin_k", "bin_v"))
-            if (
-                type(m) is BinarySelfAttention
-                and m.kv_reduction == (1, 1)
-                and folded
-                and thresholds
-                and isinstance(m.qk_matmul, KernelQK)
-                and isinstance(m.av_matmul, KernelAV)
-                and m.attn_quantizer is not None
-            ):
-                m.av_matmul.levels_input = True
-                m.__class__ = _FusedSelfAttention
-        elif isinstance(m, BinaryProjection):
-            _fold_pair(m.dense, m.norm)
-            if type(m) is BinaryProjection and type(m.norm) is _PassThrough:
-                m.__class__ = _FusedProjection
-        elif isinstance(m, BinaryMLP):
-            _fold_pair(m.fc1, m.norm1)
-            _fold_pair(m.fc2, m.norm2)
-            if type(m) is BinaryMLP and type(m.norm1) is _PassThrough and type(m.norm2) is _PassThrough:
-                m.__class__ = _FusedMLP
-                m._mean_weights = torch.full((m.ratio,), 1.0 / m.ratio)
+        if (
+            type(m) is BinarySelfAttention
+            and m.kv_reduction == (1, 1)
+            and all(_is_folded_bn(getattr(m, nm)) for nm in ("norm_q", "norm_k", "norm_v", "norm_c"))
+            and all(isinstance(getattr(m, nm), BinaryActivation) for nm in ("bin_q", "bin_k", "bin_v"))
+            and all(isinstance(getattr(m, nm), KernelLinear) for nm in ("query", "key", "value"))
+            and isinstance(m.qk_matmul, KernelQK)
+            and isinstance(m.av_matmul, KernelAV)
+            and m.attn_quantizer is not None
+            and _acts_ok(m.act_q, m.act_k, m.act_v, m.act_c)
+        ):
+            for nm in ("bin_q", "bin_k", "bin_v"):
+                getattr(m, nm).__class__ = _KernelThreshold
+            m.av_matmul.levels_input = True
+            m.__class__ = _FusedSelfAttention
+        elif type(m) is BinaryProjection and _is_folded_bn(m.norm) and _acts_ok(m.act):
+            m.__class__ = _FusedProjection
+        elif type(m) is BinaryMLP and _is_folded_bn(m.norm1) and _is_folded_bn(m.norm2) and _acts_ok(m.act1, m.act2):
+            m._mean_weights = torch.full((m.ratio,), 1.0 / m.ratio)
+            m.__class__ = _FusedMLP
         elif type(m) is MSGDCBlock and _msgdc_fusable(m):
             for d, conv in zip(m.mixer.dilations, m.mixer.convs, strict=True):
                 conv.known_border = (int(d), 0)
@@ -286,6 +279,7 @@ def fuse_runtime(model: nn.Module) -> nn.Module:
             m.build()
         elif type(m) is TokenNorm and _is_folded_bn(m):
             m.__class__ = _ChannelLastAffine
+            m._arrays = (m.norm.scale.numpy(), m.norm.shift.numpy())  # NumPy views (shared memory) for the C pass
         elif type(m) is RPReLU:
             m.__class__ = _FastRPReLU
             m._views = (m.gamma.view(1, -1, 1, 1), m.zeta.view(1, -1, 1, 1))

@@ -4,7 +4,8 @@ Each module keeps only what inference needs, as buffers (so a state dict / safet
 sign bits of the binary weight (``uint64`` words stored as ``int64``, panel layout of :mod:`biloc_core.kernels`),
 the per-output-channel weight scale ``rho`` (BiLoc Eq. 2), the real bias and the input binarizer's threshold
 ``beta`` (Eq. 1: ``sign((x - beta) / alpha) = sign(x - beta)`` because alpha > 0). The real-valued parts of the
-network (norms, RPReLU, softmax, shortcuts, stem, head) stay the torch modules they were.
+network (norms, RPReLU, softmax, shortcuts, stem, head) stay the torch modules they were; the runtime fusion of
+:mod:`biloc_core.deploy.fused` then swaps some of them for leaner forms (same buffers, same function).
 
 Exactness: the binary dot products are exact integers in both the training model (a float matmul of +-1 and +-rho)
 and here, so outputs differ only by float rounding of the scale (``fl(acc * rho)`` vs a float sum of +-rho terms).
@@ -66,7 +67,6 @@ class KernelLinear(nn.Module):
         self.register_buffer("bias", torch.zeros(out_features) if has_bias else None)
         self.register_buffer("offset", torch.zeros(in_features) if has_offset else None)
         self._plan: K.LinearPlan | None = None
-        self._post: list[tuple[torch.Tensor, torch.Tensor]] = []  # folded affines after the layer (runtime only)
 
     @classmethod
     def from_module(cls, m: BinaryLinear, threads: int = 1) -> KernelLinear:
@@ -86,30 +86,11 @@ class KernelLinear(nn.Module):
         self._plan = None  # new buffers: rebuild the plan at the next call
         super()._load_from_state_dict(*args, **kwargs)
 
-    def fold_output_affine(self, scale: torch.Tensor, shift: torch.Tensor) -> None:
-        """Makes the layer compute ``y * scale + shift`` (N,) per output channel (e.g. a folded BatchNorm after it)
-        inside the kernel's output transform: ``scale' = rho * scale``, ``bias' = b * scale + shift``.
-
-        Runtime only: the buffers (and so the state dict / deploy file) keep the unfolded layer; ``scale`` and
-        ``shift`` are kept by reference and folded when the kernel plan is (re)built. Folding twice composes them.
-        """
-        if scale.numel() != self.out_features or shift.numel() != self.out_features:
-            raise ConfigError(
-                f"fold_output_affine: expected {self.out_features} values, found {scale.numel()}/{shift.numel()}"
-            )
-        self._post.append((scale, shift))  # kept by reference: a later state-dict load of their owner is seen
-        self._plan = None
-
     def plan(self) -> K.LinearPlan:
         if self._plan is None:
             w = K.PackedMatrix(panels=_u64(self.panels), n=self.out_features, k=self.in_features)
-            scale, bias = self.scale, self.bias
-            for s, t in self._post:
-                s, t = s.detach().float().reshape(-1), t.detach().float().reshape(-1)
-                scale = scale * s
-                bias = t if bias is None else bias * s + t
             self._plan = K.LinearPlan(
-                w, scale=_f32(scale), bias=_f32(bias), offset=_f32(self.offset), threads=self.threads
+                w, scale=_f32(self.scale), bias=_f32(self.bias), offset=_f32(self.offset), threads=self.threads
             )
         return self._plan
 
@@ -131,8 +112,9 @@ class KernelLinear(nn.Module):
 class KernelConv2d(nn.Module):
     """A :class:`~biloc_core.binary.layers.BinaryConv2d` run by the kernels: (B, C, H, W) -> (B, Cout, OH, OW).
 
-    Zero padding (padded taps contribute 0, as the training model's conv of the binarized input). The result is a
-    channels-last buffer returned as an NCHW view.
+    Zero padding (padded taps contribute 0, as the training model's conv of the binarized input). An input that is a
+    channels-last buffer seen as NCHW is read in place (the kernels' NHWC layout); the result is a channels-last
+    buffer returned as an NCHW view.
     """
 
     binary = True
@@ -162,8 +144,9 @@ class KernelConv2d(nn.Module):
         self.register_buffer("scale", torch.zeros(out_channels))
         self.register_buffer("bias", torch.zeros(out_channels) if has_bias else None)
         self.register_buffer("offset", torch.zeros(in_channels) if has_offset else None)
-        #: (rows, cols) of a zero border the caller is known to add around an already-binary input (runtime only,
-        #: set by :func:`~biloc_core.deploy.fused.fuse_runtime`): cropped and turned into kernel padding unscanned
+        #: (rows, cols) of the zero border that the training model pads around this conv's already-binary input and
+        #: that the deploy caller leaves out (runtime only, set by :func:`~biloc_core.deploy.fused.fuse_runtime`):
+        #: the kernels add it as zero padding; the input is not scanned for zeros
         self.known_border: tuple[int, int] | None = None
 
     @staticmethod
@@ -223,10 +206,8 @@ class KernelConv2d(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         kh, kw = self.kernel_size
         pad = self.padding
-        if self.offset is None and self.known_border is not None:
-            bh, bw = self.known_border
-            x = x[..., bh : x.shape[-2] - bh, bw : x.shape[-1] - bw]
-            pad = (pad[0] + bh, pad[1] + bw)
+        if self.offset is None and self.known_border is not None:  # the caller left the zero border to us
+            pad = (pad[0] + self.known_border[0], pad[1] + self.known_border[1])
         elif self.offset is None:  # input already +-1: an outside zero padding becomes the kernels' padding
             x, extra = self._strip_zero_border(x)
             pad = (pad[0] + extra[0], pad[1] + extra[1])
@@ -234,10 +215,15 @@ class KernelConv2d(nn.Module):
             words=_u64(self.words), cout=self.out_channels, cin_g=self.in_channels // self.groups, kh=kh, kw=kw,
             groups=self.groups,
         )  # fmt: skip
+        x = x.detach().float()
+        nhwc = x.permute(0, 2, 3, 1)
+        if nhwc.is_contiguous():  # a channels-last buffer: the kernels' fast layout, read in place
+            arr, layout = nhwc.numpy(), "nhwc"
+        else:
+            arr, layout = x.contiguous().numpy(), "nchw"
         y = K.binary_conv2d(
-            x.detach().float().contiguous().numpy(), packed, stride=self.stride, padding=pad,
-            dilation=self.dilation, layout="nchw", offset=_f32(self.offset), scale=_f32(self.scale),
-            bias=_f32(self.bias), threads=self.threads,
+            arr, packed, stride=self.stride, padding=pad, dilation=self.dilation, layout=layout,
+            offset=_f32(self.offset), scale=_f32(self.scale), bias=_f32(self.bias), threads=self.threads,
         )  # fmt: skip
         return torch.from_numpy(y).permute(0, 3, 1, 2)
 

@@ -484,11 +484,13 @@ def rprelu(
     res: np.ndarray | None = None,
     out: np.ndarray | None = None,
     accumulate: bool = False,
+    affine: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Residual add + RPReLU in one pass over (M, C) float32 rows (the deploy runtime's ``act(y + res)``).
+    """Per-channel affine + residual add + RPReLU in one pass over (M, C) float32 rows: ``act(norm(y) + res)``.
 
-    ``t = y + res`` (``res`` (M, P) with C % P == 0 is read repeated along the channels, ``res[i, j mod P]``; None:
-    t = y), ``u = t - gamma``, ``v = u if u >= 0 else slope * u``, ``w = v + zeta`` (gamma, slope, zeta (C,));
+    ``a = y * s + t`` with ``affine = (s, t)`` (C,) (a folded BatchNorm; None: a = y); ``t = a + res`` (``res``
+    (M, P) with C % P == 0 is read repeated along the channels, ``res[i, j mod P]``; None: t = a),
+    ``u = t - gamma``, ``v = u if u >= 0 else slope * u``, ``w = v + zeta`` (gamma, slope, zeta (C,));
     ``out = out + w`` with ``accumulate`` else ``w``. Each step is one IEEE float32 operation in that order (no FMA),
     so the result is bit-equal to the same sequence of torch ops. ``out`` may be ``y`` (in place); default: new.
     """
@@ -508,9 +510,10 @@ def rprelu(
         out = np.empty_like(y)
     elif out.dtype != np.float32 or out.shape != (m, c) or not out.flags.c_contiguous:
         raise KernelError(f"rprelu: expected a C-contiguous ({m}, {c}) float32 out, found {out.dtype} {out.shape}")
+    a_s, a_t = (None, None) if affine is None else (_vec(affine[0], c, "affine scale"), _vec(affine[1], c, "shift"))
     _run(
-        _bk.rprelu, y, res, m, c, p, _vec(gamma, c, "gamma"), _vec(slope, c, "slope"), _vec(zeta, c, "zeta"), out,
-        int(bool(accumulate)),
+        _bk.rprelu, y, a_s, a_t, res, m, c, p, _vec(gamma, c, "gamma"), _vec(slope, c, "slope"), _vec(zeta, c, "zeta"),
+        out, int(bool(accumulate)),
     )  # fmt: skip
     return out
 

@@ -4,6 +4,8 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include <string.h>
+
 #include "csrc/bitkernels.h"
 
 typedef struct {
@@ -351,56 +353,90 @@ static PyObject *py_linear(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
-/* rprelu(y, res, M, C, period, gamma, slope, zeta, out, accumulate): the deploy runtime's RPReLU after a residual
- * add, one pass over (M, C) float32 rows. Per element, in this order and with separate IEEE single operations (the
- * module is built with -ffp-contract=off, so nothing is fused into an FMA):
- *     t = y + res[i, j mod period] (res None: t = y);  u = t - gamma[j];  v = u >= 0 ? u : slope[j] * u;
+/* rprelu(y, affine_scale, affine_shift, res, M, C, period, gamma, slope, zeta, out, accumulate): the deploy
+ * runtime's ``RPReLU(norm(y) + res)`` in one pass over (M, C) float32 rows. Per element, in this order and with
+ * separate IEEE single operations (the module is built with -ffp-contract=off, so nothing becomes an FMA):
+ *     a = affine given ? y * affine_scale[j] + affine_shift[j] : y     (a folded BatchNorm: x * s + t)
+ *     t = res given ? a + res[i, j mod period] : a;  u = t - gamma[j];  v = u >= 0 ? u : slope[j] * u;
  *     w = v + zeta[j];  out = accumulate ? out + w : w
- * = torch's ``where(u >= 0, u, slope * u) + zeta`` on ``y + res`` op by op, so the results are bit-equal. ``period``
- * < C reads a residual of width period repeated along the channels (BinaryMLP's ``x.repeat``). out may alias y. */
+ * = the torch ops of the training model's ``where(u >= 0, u, slope * u) + zeta`` after ``x * s + t`` and the
+ * residual add, op by op, so the results are bit-equal. ``period`` < C reads a residual of width period repeated
+ * along the channels (BinaryMLP's ``x.repeat``). out may alias y. */
+
+/* u >= 0 ? u : a as a bit select (no branch): compilers vectorize it, where a float ?: with the multiply in one arm
+ * stays a mispredicted branch per element under the default trapping-math (measured 19x slower on random data) */
+static inline float rprelu_select(float u, float a) {
+    uint32_t ub, ab, m;
+    float v;
+    memcpy(&ub, &u, 4), memcpy(&ab, &a, 4);
+    m = (uint32_t)0 - (uint32_t)(u >= 0.0f);
+    ub = (ub & m) | (ab & ~m);
+    memcpy(&v, &ub, 4);
+    return v;
+}
+
+/* one row segment of n channels; the conditions are loop-invariant (the compiler unswitches and vectorizes each
+ * variant). y is not restrict: o may alias it. */
+static void rprelu_row(const float *y, const float *restrict as, const float *restrict at, const float *restrict r,
+                       const float *restrict g, const float *restrict s, const float *restrict z, float *o,
+                       Py_ssize_t n, int accumulate) {
+    for (Py_ssize_t j = 0; j < n; ++j) {
+        float t = y[j];
+        float u, w;
+        if (as) t = t * as[j] + at[j];
+        if (r) t = t + r[j];
+        u = t - g[j];
+        w = rprelu_select(u, s[j] * u) + z[j];
+        o[j] = accumulate ? o[j] + w : w;
+    }
+}
+
 static PyObject *py_rprelu(PyObject *self, PyObject *args) {
-    PyObject *oy, *ores, *og, *osl, *oz, *oout;
+    PyObject *oy, *oas, *oat, *ores, *og, *osl, *oz, *oout;
     Py_ssize_t M, C, P;
     int accumulate;
-    bkbuf y, res, g, sl, z, out;
+    bkbuf y, as, at, res, g, sl, z, out;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOnnnOOOOi", &oy, &ores, &M, &C, &P, &og, &osl, &oz, &oout, &accumulate))
+    if (!PyArg_ParseTuple(args, "OOOOnnnOOOOi", &oy, &oas, &oat, &ores, &M, &C, &P, &og, &osl, &oz, &oout,
+                          &accumulate))
         return NULL;
-    if (M < 0 || C < 0 || P < 1 || P > C || (C > 0 && C % P)) return bk_raise(BK_ERR_ARG);
-    memset(&y, 0, sizeof(y)), memset(&res, 0, sizeof(res)), memset(&g, 0, sizeof(g));
-    memset(&sl, 0, sizeof(sl)), memset(&z, 0, sizeof(z)), memset(&out, 0, sizeof(out));
+    if (M < 0 || C < 0 || P < 1 || P > C || (C > 0 && C % P) || ((oas == Py_None) != (oat == Py_None)))
+        return bk_raise(BK_ERR_ARG);
+    memset(&y, 0, sizeof(y)), memset(&as, 0, sizeof(as)), memset(&at, 0, sizeof(at)), memset(&res, 0, sizeof(res));
+    memset(&g, 0, sizeof(g)), memset(&sl, 0, sizeof(sl)), memset(&z, 0, sizeof(z)), memset(&out, 0, sizeof(out));
     if (bkbuf_get(oy, &y, 0, 0, 4 * (size_t)M * (size_t)C, "y") ||
+        bkbuf_get(oas, &as, 0, 1, 4 * (size_t)C, "affine_scale") ||
+        bkbuf_get(oat, &at, 0, 1, 4 * (size_t)C, "affine_shift") ||
         bkbuf_get(ores, &res, 0, 1, 4 * (size_t)M * (size_t)P, "res") ||
         bkbuf_get(og, &g, 0, 0, 4 * (size_t)C, "gamma") || bkbuf_get(osl, &sl, 0, 0, 4 * (size_t)C, "slope") ||
-        bkbuf_get(oz, &z, 0, 0, 4 * (size_t)C, "zeta") || bkbuf_get(oout, &out, 1, 0, 4 * (size_t)M * (size_t)C, "out")) {
-        bkbuf_release(&y), bkbuf_release(&res), bkbuf_release(&g), bkbuf_release(&sl), bkbuf_release(&z);
-        bkbuf_release(&out);
+        bkbuf_get(oz, &z, 0, 0, 4 * (size_t)C, "zeta") ||
+        bkbuf_get(oout, &out, 1, 0, 4 * (size_t)M * (size_t)C, "out")) {
+        bkbuf_release(&y), bkbuf_release(&as), bkbuf_release(&at), bkbuf_release(&res), bkbuf_release(&g);
+        bkbuf_release(&sl), bkbuf_release(&z), bkbuf_release(&out);
         return NULL;
     }
     {
         const float *py = (const float *)bkbuf_ptr(&y), *pr = (const float *)bkbuf_ptr(&res);
+        const float *pas = (const float *)bkbuf_ptr(&as), *pat = (const float *)bkbuf_ptr(&at);
         const float *pg = (const float *)bkbuf_ptr(&g), *ps = (const float *)bkbuf_ptr(&sl);
         const float *pz = (const float *)bkbuf_ptr(&z);
         float *po = (float *)bkbuf_ptr(&out);
         Py_BEGIN_ALLOW_THREADS for (Py_ssize_t i = 0; i < M; ++i) {
             const float *yr = py + i * C;
-            const float *rr = pr ? pr + i * P : NULL;
             float *orow = po + i * C;
-            for (Py_ssize_t j0 = 0; j0 < C; j0 += P) {
-                for (Py_ssize_t jj = 0; jj < P; ++jj) {
-                    const Py_ssize_t j = j0 + jj;
-                    float t = rr ? yr[j] + rr[jj] : yr[j];
-                    float u = t - pg[j];
-                    float v = u >= 0.0f ? u : ps[j] * u;
-                    float w = v + pz[j];
-                    orow[j] = accumulate ? orow[j] + w : w;
-                }
+            if (pr) {
+                const float *rr = pr + i * P;
+                for (Py_ssize_t j0 = 0; j0 < C; j0 += P)
+                    rprelu_row(yr + j0, pas ? pas + j0 : NULL, pat ? pat + j0 : NULL, rr, pg + j0, ps + j0, pz + j0,
+                               orow + j0, P, accumulate);
+            } else {
+                rprelu_row(yr, pas, pat, NULL, pg, ps, pz, orow, C, accumulate);
             }
         }
         Py_END_ALLOW_THREADS
     }
-    bkbuf_release(&y), bkbuf_release(&res), bkbuf_release(&g), bkbuf_release(&sl), bkbuf_release(&z);
-    bkbuf_release(&out);
+    bkbuf_release(&y), bkbuf_release(&as), bkbuf_release(&at), bkbuf_release(&res), bkbuf_release(&g);
+    bkbuf_release(&sl), bkbuf_release(&z), bkbuf_release(&out);
     Py_RETURN_NONE;
 }
 
