@@ -32,12 +32,21 @@ class SensorPreset:
         ring_elevations_deg: elevation (deg) of each ring number 0..n-1 in the vendor's numbering.
         scan_period_s: nominal sweep period.
         description: human-readable origin of the numbers.
+        laser_to_ring: ring of each laser id in FIRING order, where the driver or dataset numbers lasers that way
+            (the HDL-32E's two banks interleave: laser 0 is the lowest beam, laser 1 the 17th), else None.
     """
 
     name: str
     ring_elevations_deg: tuple[float, ...]
     scan_period_s: float
     description: str
+    laser_to_ring: tuple[int, ...] | None = None
+
+    def laser_elevations_deg(self) -> tuple[float, ...]:
+        """Elevation of each laser id in firing order (needs ``laser_to_ring``)."""
+        if self.laser_to_ring is None:
+            raise ConfigError(f"sensor {self.name!r} has no firing-order laser table")
+        return tuple(self.ring_elevations_deg[r] for r in self.laser_to_ring)
 
     @property
     def n_rings(self) -> int:
@@ -58,7 +67,12 @@ SENSORS: dict[str, SensorPreset] = {
     p.name: p
     for p in (
         SensorPreset(
-            "hdl32e", _hdl32e(), 0.1, "Velodyne HDL-32E (Oxford Radar RobotCar, NCLT, sim-town); ring 0 lowest"
+            "hdl32e",
+            _hdl32e(),
+            0.1,
+            "Velodyne HDL-32E (Oxford Radar RobotCar, NCLT, sim-town); ring 0 lowest",
+            # laser id l (firing order, the HDL-32E manual's vertical angle table) -> ring l // 2 + 16 (l % 2)
+            tuple(i // 2 + 16 * (i % 2) for i in range(32)),
         ),
         SensorPreset(
             "vlp32c",

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from biloc_core.bags.reader import default_cloud_topic, iter_clouds, open_bag
-from biloc_core.errors import ProjectionError
+from biloc_core.errors import ConfigError, ProjectionError
 from biloc_core.projection import ProjectionConfig, project, project_cloud
 from biloc_core.sensors import SENSORS, get_sensor, measure_ring_elevations
 
@@ -159,3 +159,13 @@ def test_c_kernel_equals_numpy_reference(mode: str) -> None:
             same = a.mask & b.mask
             close = np.isclose(a.image[:, same], b.image[:, same], rtol=1e-6, atol=1e-6).all(axis=0)
             assert close.mean() > 0.999
+
+
+def test_hdl32e_firing_order_table_interleaves_the_two_banks() -> None:
+    s = get_sensor("hdl32e")
+    # HDL-32E manual: laser 0 = -30.67, laser 1 = -9.33, laser 2 = -29.33, ..., laser 30 = -10.67, laser 31 = +10.67
+    assert s.laser_elevations_deg()[:4] == (-30.67, -9.33, -29.33, -8.0)
+    assert s.laser_elevations_deg()[30:] == (-10.67, 10.67)
+    assert sorted(s.laser_to_ring) == list(range(32))
+    with pytest.raises(ConfigError, match="no firing-order laser table"):
+        get_sensor("vlp32c").laser_elevations_deg()

@@ -35,6 +35,7 @@ from biloc_core.geometry import (
     quat_normalize,
     quat_to_matrix,
 )
+from biloc_core.sensors import get_sensor
 
 # p_enu = NED_TO_ENU @ p_ned: (north, east, down) -> (east, north, up). det = +1 (a 180 deg turn about (1, 1, 0)).
 NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -45,7 +46,7 @@ Q_FRD_TO_FLU = quat_from_matrix(FRD_TO_FLU)
 
 # HDL-32E laser id (firing order) -> ring (0 = lowest beam). The manual's elevation table interleaves the two
 # banks: even laser 2k points at -30.67 + 4k/3 deg (ring k), odd laser 2k+1 at -9.33 + 4k/3 deg (ring 16 + k).
-HDL32E_LASER_TO_RING = np.array([(i // 2) + 16 * (i % 2) for i in range(32)], dtype=np.uint16)
+HDL32E_LASER_TO_RING = np.array(get_sensor("hdl32e").laser_to_ring, dtype=np.uint16)
 for _const in (NED_TO_ENU, FRD_TO_FLU, Q_NED_TO_ENU, Q_FRD_TO_FLU, HDL32E_LASER_TO_RING):
     _const.setflags(write=False)
 del _const

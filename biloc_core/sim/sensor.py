@@ -26,46 +26,14 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from biloc_core.sensors import get_sensor
 from biloc_core.sim import materials as mats
 from biloc_core.sim.drives import MovingVehicle, Trajectory
 from biloc_core.sim.raycast import SceneCaster, intersect_boxes
 from biloc_core.sim.roads import GroundRaster
 
 # HDL-32E laser elevations (deg) by laser id, i.e. in firing order (HDL-32E user manual, vertical angle table)
-HDL32E_LASER_ELEVATIONS_DEG: tuple[float, ...] = (
-    -30.67,
-    -9.33,
-    -29.33,
-    -8.00,
-    -28.00,
-    -6.67,
-    -26.67,
-    -5.33,
-    -25.33,
-    -4.00,
-    -24.00,
-    -2.67,
-    -22.67,
-    -1.33,
-    -21.33,
-    0.00,
-    -20.00,
-    1.33,
-    -18.67,
-    2.67,
-    -17.33,
-    4.00,
-    -16.00,
-    5.33,
-    -14.67,
-    6.67,
-    -13.33,
-    8.00,
-    -12.00,
-    9.33,
-    -10.67,
-    10.67,
-)
+HDL32E_LASER_ELEVATIONS_DEG: tuple[float, ...] = get_sensor("hdl32e").laser_elevations_deg()
 # ego vehicle boxes in base_link: (x0, x1, y half width, z0, z1) metres
 EGO_BODY: tuple[tuple[float, float, float, float, float], ...] = (
     (-1.0, 3.6, 0.93, 0.15, 1.0),
