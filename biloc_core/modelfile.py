@@ -205,6 +205,29 @@ def read_model_info(path: str | os.PathLike) -> ModelInfo:
     return ModelInfo.from_dict(doc)
 
 
+def load_checked_state(model: Any, tensors: dict[str, Any], source: str, what: str) -> None:
+    """Load ``tensors`` into ``model`` after checking that names, shapes and dtypes match exactly.
+
+    Raises:
+        ModelFileError: naming ``source`` (the file) and ``what`` (the architecture or runtime expected).
+    """
+    own = model.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    unexpected = sorted(set(tensors) - set(own))
+    if missing or unexpected:
+        raise ModelFileError(
+            f"{source}: tensors do not match {what}: "
+            f"{len(missing)} missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]})"
+        )
+    for k, v in own.items():
+        if tuple(tensors[k].shape) != tuple(v.shape) or tensors[k].dtype != v.dtype:
+            raise ModelFileError(
+                f"{source}: tensor {k!r} is {tuple(tensors[k].shape)} {tensors[k].dtype}, "
+                f"{what} expects {tuple(v.shape)} {v.dtype}"
+            )
+    model.load_state_dict(tensors)
+
+
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[Localizer, ModelInfo]:
     """Rebuild the localizer of a model file (eval mode, pose statistics and decode defaults set) and its info."""
     from safetensors.torch import load_file
@@ -219,21 +242,7 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         model = build_model(info.model)
     except BilocError as err:
         raise ModelFileError(f"{p!r}: cannot build its architecture: {err}") from err
-    own = model.state_dict()
-    missing = sorted(set(own) - set(tensors))
-    unexpected = sorted(set(tensors) - set(own))
-    if missing or unexpected:
-        raise ModelFileError(
-            f"{p!r}: tensors do not match architecture {info.model.name!r}: "
-            f"{len(missing)} missing (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]})"
-        )
-    for k, v in own.items():
-        if tuple(tensors[k].shape) != tuple(v.shape) or tensors[k].dtype != v.dtype:
-            raise ModelFileError(
-                f"{p!r}: tensor {k!r} is {tuple(tensors[k].shape)} {tensors[k].dtype}, "
-                f"the architecture expects {tuple(v.shape)} {v.dtype}"
-            )
-    model.load_state_dict(tensors)
+    load_checked_state(model, tensors, f"{p!r}", f"architecture {info.model.name!r}")
     model.to(device)
     model.eval()
     model.pose_stats = info.pose_stats

@@ -35,7 +35,7 @@ from biloc_core.deploy.layers import (
     fold_batchnorms,
 )
 from biloc_core.errors import BilocError, ModelFileError
-from biloc_core.modelfile import ModelInfo
+from biloc_core.modelfile import ModelInfo, load_checked_state
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.registry import build_model
 
@@ -110,20 +110,7 @@ def load_deploy(path: str | os.PathLike, threads: int = 1) -> tuple[Localizer, M
         model = fold_batchnorms(convert_binary_layers(build_model(info.model), threads, empty=True), empty=True)
     except BilocError as err:
         raise ModelFileError(f"{p!r}: cannot build the deploy runtime of {info.model.name!r}: {err}") from err
-    own = model.state_dict()
-    missing, unexpected = sorted(set(own) - set(tensors)), sorted(set(tensors) - set(own))
-    if missing or unexpected:
-        raise ModelFileError(
-            f"{p!r}: tensors do not match the deploy runtime of {info.model.name!r}: {len(missing)} missing "
-            f"(e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]})"
-        )
-    for k, v in own.items():
-        if tuple(tensors[k].shape) != tuple(v.shape) or tensors[k].dtype != v.dtype:
-            raise ModelFileError(
-                f"{p!r}: tensor {k!r} is {tuple(tensors[k].shape)} {tensors[k].dtype}, "
-                f"the runtime expects {tuple(v.shape)} {v.dtype}"
-            )
-    model.load_state_dict(tensors)
+    load_checked_state(model, tensors, f"{p!r}", f"the deploy runtime of {info.model.name!r}")
     fuse_runtime(model)
     model.eval()
     model.pose_stats = info.pose_stats
