@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from biloc_core.bags.writer import BagWriter
 from biloc_core.data import CacheSettings, FrameCache, WindowDataset, build_cache, window_indices, window_offsets
@@ -175,3 +176,8 @@ def test_window_dataset_never_crosses_bags(tmp_path: Path) -> None:
     mean, std = cache.projection.mean[4], cache.projection.std[4]
     k = np.round(inten[item["masks"].numpy()].reshape(3, -1)[:, 0] * std + mean)
     np.testing.assert_array_equal(k, np.round((cache.stamps_ns[f] - T0) / (S // 10)))
+    # it batches with torch's DataLoader
+    from torch.utils.data import DataLoader
+
+    batch = next(iter(DataLoader(ds, batch_size=4, shuffle=False)))
+    assert batch["images"].shape == (4, 3, 5, 32, 512) and batch["t"].dtype == torch.float64

@@ -16,6 +16,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch
+from torch.utils.data import Dataset
 
 from biloc_core.data.cache import FrameCache
 
@@ -62,8 +64,8 @@ def window_indices(cache: FrameCache, bags: Sequence[int] | None = None) -> tupl
     return (np.concatenate(out) if out else np.zeros((0, 3), np.int64)), invalid
 
 
-class WindowDataset:
-    """A torch-style map dataset of windows.
+class WindowDataset(Dataset):
+    """A torch map-style Dataset of windows (use it with ``torch.utils.data.DataLoader``).
 
     Item ``i``: dict with
         images (3, 5, H, W) float32 tensor, oldest first; masks (3, H, W) bool tensor;
@@ -80,8 +82,6 @@ class WindowDataset:
         return int(self.windows.shape[0])
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        import torch
-
         frames = self.windows[i]
         pairs = [self.cache.image(int(f)) for f in frames]
         return {
