@@ -49,3 +49,7 @@ class DatasetError(BilocError):
 
 class KernelError(BilocError, ValueError):
     """A bit-kernel call with operands of the wrong shape or dtype, or a dispatch path this CPU or build cannot run."""
+
+
+class ExperimentError(BilocError):
+    """An experiment plan cannot go on (a failed pilot check, an unknown run, missing results)."""

@@ -19,6 +19,7 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("evaluate", "evaluate", "per-sequence errors, baselines, calibration, plots and predictions of a model"),
     ("bench", "bench", "time the packed 1-bit kernels against torch fp32 / bf16 on a preset's binary layers"),
     ("export", "export", "packed deploy model of a trained localizer (binary layers as bits for the C kernels)"),
+    ("experiment", "experiment", "the BiLoc comparison on sim-town as a resumable plan; RESULTS.md from predictions"),
 ]
 
 EPILOG = """\

@@ -1,0 +1,321 @@
+"""RESULTS.md of the comparison, rebuilt from the stored per-frame predictions only (no model is loaded).
+
+Inputs under the experiment directory (:mod:`biloc_core.experiment`): ``plan.json`` (which run is which method,
+seed and group) and ``eval/test/<run>/predictions/<seq>.npz`` (:class:`biloc_core.evaluate.Predictions`). Every
+number is recomputed from the predictions: per sequence the mean position error (m) and mean orientation error
+(deg) of the K = 1 answer; the average over sequences; over seeds the mean and the sample standard deviation
+(ddof = 1) of those numbers. The baselines (mean training pose, Scan Context retrieval) come from the predictions'
+stored baseline poses. The cost table (Table 1 protocol) is passed in (:func:`cost_rows` measures it with
+:mod:`biloc_core.complexity`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from biloc_core.errors import ExperimentError
+
+METHOD_LABELS: dict[str, str] = {
+    "teacher": "DiffLoc teacher (real-valued)",
+    "reactnet": "ReActNet",
+    "binaryvit": "BinaryViT",
+    "bhvit": "BHViT",
+    "biloc": "BiLoc (BHViT + aux)",
+}
+METHOD_PRESETS: dict[str, str] = {
+    "teacher": "diffloc-t",
+    "reactnet": "reactnet-t",
+    "binaryvit": "binaryvit-t",
+    "bhvit": "bhvit-t",
+    "biloc": "biloc-t",
+}
+
+DEVIATIONS = (
+    "CPU scale: the `-t` model presets (widths x 1/8, depths x 1/2), sim-town instead of Oxford / NCLT, batch 16, "
+    "far fewer epochs (config/simtown.yaml); the teacher uses the patch stem instead of the ConvStem.",
+    "No DINOv2 weights: the teacher's ViT is trained from scratch, not initialised from DINOv2.",
+    "No static-object mask: sim-town has no semantic labels, so moving objects are not masked out of the range images.",
+    "Corrected augmentation labels (`augment.label_mode: consistent`: label R_gt R_aug^T with the translation moved) "
+    "instead of DiffLoc's R_aug R_gt with the translation unchanged.",
+    "Lambda: the paper tuned lambda1 / lambda2 on a test sequence (Fig. 6); here they are fixed by the recipe "
+    "(0.8 / 0.05) and the ablation is reported on the test drives only as an ablation, not used for selection.",
+    "The pilot (validation drives) reuses the main teacher and the seed-0 BHViT run.",
+)
+
+
+@dataclass(frozen=True)
+class SeqStats:
+    """Mean errors of one run on one sequence: position (m) and orientation (deg), over n frames."""
+
+    t_m: float
+    r_deg: float
+    n: int
+
+
+def sequence_stats(pred: object, which: str = "model") -> SeqStats | None:
+    """Mean errors of the K = 1 answer (``which`` "model") or a stored baseline ("meanpose", "retrieval")."""
+    from biloc_core.evaluate import errors
+
+    if which == "model":
+        t_hat, q_hat = pred.t_pred, pred.q_pred
+    else:
+        if f"t_{which}" not in pred.extra:
+            return None
+        t_hat, q_hat = pred.extra[f"t_{which}"], pred.extra[f"q_{which}"]
+    te, re = errors(t_hat, q_hat, pred.t_gt, pred.q_gt)
+    return SeqStats(float(np.mean(te)), float(np.mean(re)), int(te.size))
+
+
+def load_run(eval_dir: Path) -> dict[str, object]:
+    """{sequence name: Predictions} of one evaluation directory (sorted by name)."""
+    from biloc_core.evaluate import Predictions
+
+    pdir = eval_dir / "predictions"
+    files = sorted(pdir.glob("*.npz")) if pdir.is_dir() else []
+    return {p.name: p for p in (Predictions.load_npz(f) for f in files)}
+
+
+def spread(values: Sequence[float]) -> tuple[float, float | None]:
+    """(mean, sample std with ddof = 1, or None for a single value)."""
+    v = np.asarray(values, dtype=np.float64)
+    return float(v.mean()), (float(v.std(ddof=1)) if v.size > 1 else None)
+
+
+def _fmt(mean: float, std: float | None, digits: int) -> str:
+    if math.isnan(mean):
+        return "-"
+    return f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if std is not None else "")
+
+
+def accuracy_table(runs: dict[str, list[dict[str, SeqStats]]], sequences: list[str], digits: int = 2) -> dict:
+    """Per method, per sequence and average: mean over seeds (and std) of the mean errors.
+
+    Args:
+        runs: {method label: [per seed {sequence: SeqStats}]}. sequences: the column order.
+    Returns {method: {sequence | "average": {t_m, t_std, r_deg, r_std, seeds}}}.
+    """
+    out: dict[str, dict] = {}
+    for method, seeds in runs.items():
+        row: dict[str, dict] = {}
+        for seq in sequences:
+            vals = [s[seq] for s in seeds if seq in s]
+            if not vals:
+                continue
+            t, ts = spread([v.t_m for v in vals])
+            r, rs = spread([v.r_deg for v in vals])
+            row[seq] = {"t_m": t, "t_std": ts, "r_deg": r, "r_std": rs, "seeds": len(vals)}
+        full = [s for s in seeds if all(q in s for q in sequences)]
+        if full:
+            t, ts = spread([float(np.mean([s[q].t_m for q in sequences])) for s in full])
+            r, rs = spread([float(np.mean([s[q].r_deg for q in sequences])) for s in full])
+            row["average"] = {"t_m": t, "t_std": ts, "r_deg": r, "r_std": rs, "seeds": len(full)}
+        out[method] = row
+    return out
+
+
+def markdown_accuracy(tab: dict, sequences: list[str], digits: int = 2) -> str:
+    cols = [*sequences, "average"]
+    lines = ["| Method | seeds | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 2)]
+    for method, row in tab.items():
+        n = row.get("average", {}).get("seeds") or max((c["seeds"] for c in row.values()), default=0)
+        cells = []
+        for c in cols:
+            s = row.get(c)
+            cells.append(
+                "-"
+                if s is None
+                else f"{_fmt(s['t_m'], s['t_std'], digits)} m / {_fmt(s['r_deg'], s['r_std'], digits)} deg"
+            )
+        lines.append(f"| {method} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def cost_rows(presets: Sequence[str]) -> dict[str, dict]:
+    """Table 1 quantities of model presets (biloc_core.complexity, paper basis: 3 frames + 10 DDIM steps, K = 1)."""
+    from biloc_core.complexity import measure_preset
+
+    return {p: measure_preset(p).to_dict() for p in presets}
+
+
+def markdown_costs(costs: dict[str, dict]) -> str:
+    """Cost rows + the paper's Table 1 (params M, OPs G) of the paper-scale preset the CPU preset is scaled from."""
+    from biloc_core.complexity import TABLE1
+
+    lines = [
+        "| Preset | Params (M) | OPs (G) | Memory (MB) | OPs per scan (G) | paper Table 1: Params (M) / OPs (G) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, c in costs.items():
+        paper = TABLE1.get(name.removesuffix("-t"))
+        ref = f"{paper[0]:g} / {paper[1]:g}" if paper else "-"
+        lines.append(
+            f"| {name} | {c['params_m']:.3f} | {c['ops_g']:.4f} | {c['memory_mb']:.3f} | {c['scan_ops_g']:.4f} "
+            f"| {ref} |"
+        )
+    lines += [
+        "",
+        "OPs = FLOPs + BOPs / 64 per window (3 frame encodings + 10 DDIM steps, K = 1); memory = 32 bits per real and "
+        "1 bit per binary parameter. Rows are the registered presets (diffloc-t with its ConvStem; the sim-town "
+        "teacher was trained with the patch stem, config/simtown.yaml).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def markdown_pilot(pilot: dict) -> str:
+    """The pilot's checks (pilot.json) as a list, with PASSED / FAILED."""
+    head = "Pilot on the validation drives: " + ("PASSED" if pilot["passed"] else "FAILED (the plan was forced on)")
+    lines = [head, ""]
+    for c in pilot["checks"]:
+        verdict = "pass" if c["passed"] else "FAIL"
+        lines.append(f"- {c['name']} ({c['rule']}): {c['lhs_m']:.2f} m vs {c['rhs_m']:.2f} m: {verdict}")
+    return "\n".join(lines) + "\n"
+
+
+def _plan_runs(exp_dir: Path) -> list[dict]:
+    """The test evaluation steps of the stored plan, each with its training run's overrides."""
+    path = exp_dir / "plan.json"
+    try:
+        plan = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ExperimentError(f"no experiment plan at {path} (run `biloc experiment paper` first): {err}") from err
+    train = {s["run"]: s for s in plan["steps"] if s["kind"] == "train"}
+    tests = [s for s in plan["steps"] if s["kind"] == "evaluate" and s["split"] == "test"]
+    return [{**s, "overrides": train[s["run"]]["overrides"] if s["run"] in train else []} for s in tests]
+
+
+def build_results(
+    exp_dir: str | os.PathLike,
+    md_path: str | os.PathLike,
+    commit: str | None,
+    costs: dict[str, dict] | None = None,
+    digits: int = 2,
+) -> dict:
+    """Write the results markdown to ``md_path`` from the stored test predictions; return the numbers.
+
+    Args:
+        exp_dir: the experiment directory. commit: the git commit stamped in the header (None: "unknown").
+        costs: {preset: CostReport.to_dict()} for the cost table (None: left out, stated in the file).
+    Returns {"accuracy": accuracy_table(...), "baselines": ..., "ablation": [rows], "sequences": [...],
+    "missing": [runs without predictions]}.
+    """
+    exp = Path(exp_dir)
+    md = Path(md_path)
+    runs = _plan_runs(exp)
+    by_method: dict[str, list[dict[str, SeqStats]]] = {}
+    ablation: list[tuple[str, float, float, dict[str, SeqStats]]] = []
+    baselines: dict[str, list[dict[str, SeqStats]]] = {}
+    plots: list[tuple[str, str, Path]] = []
+    missing: list[str] = []
+    sequences: set[str] = set()
+    for s in runs:
+        preds = load_run(exp / "eval" / "test" / s["run"])
+        if not preds:
+            if not s["optional"]:  # an ablation run not (yet) done is simply absent from the ablation table
+                missing.append(s["run"])
+            continue
+        stats = {n: sequence_stats(p) for n, p in preds.items()}
+        sequences.update(stats)
+        if s["group"] == "ablation":
+            l1, l2 = _lambdas(exp, s["run"], s["overrides"])
+            ablation.append((s["run"], l1, l2, stats))
+        else:
+            by_method.setdefault(METHOD_LABELS.get(s["method"], s["method"]), []).append(stats)
+        if s["run"] == "teacher" or not baselines:  # the teacher's (any run's until the teacher's is found)
+            for which, label in (("meanpose", "mean training pose"), ("retrieval", "Scan Context retrieval")):
+                b = {n: sequence_stats(p, which) for n, p in preds.items()}
+                if all(v is not None for v in b.values()):
+                    baselines[label] = [b]
+        for n in preds:
+            png = exp / "eval" / "test" / s["run"] / "plots" / f"trajectory_{n}.png"
+            if png.exists():
+                plots.append((s["run"], n, png))
+    seqs = sorted(sequences)
+    acc = accuracy_table(by_method, seqs, digits)
+    base = accuracy_table(baselines, seqs, digits)
+    if ablation:
+        centre = load_run(exp / "eval" / "test" / "biloc_s0")
+        if centre:
+            l1, l2 = _lambdas(exp, "biloc_s0", [])
+            ablation.append(("biloc_s0", l1, l2, {n: sequence_stats(p) for n, p in centre.items()}))
+    abl_rows = [
+        {
+            "run": run,
+            "lambda1": l1,
+            "lambda2": l2,
+            "t_m": float(np.mean([st[q].t_m for q in seqs if q in st])),
+            "r_deg": float(np.mean([st[q].r_deg for q in seqs if q in st])),
+        }
+        for run, l1, l2, st in sorted(ablation, key=lambda a: (a[1], a[2]))
+    ]
+
+    text = [
+        "# BiLoc comparison on sim-town",
+        "",
+        f"Generated by `biloc experiment results` from the stored per-frame predictions of `{exp}` at git commit "
+        f"`{commit or 'unknown'}`. Cells: mean position error (m) / mean orientation error (deg) of the K = 1 answer "
+        "on the test drives; over seeds: mean ± sample standard deviation (ddof 1) of the per-seed numbers.",
+        "",
+        "## Pilot",
+        "",
+        markdown_pilot(json.loads((exp / "pilot.json").read_text()))
+        if (exp / "pilot.json").exists()
+        else "No pilot result (pilot.json) yet.\n",
+        "## Accuracy (Table 2 style)",
+        "",
+        markdown_accuracy(acc, seqs, digits) if acc else "No test predictions yet.\n",
+        "## Baselines (over the training drives)",
+        "",
+        markdown_accuracy(base, seqs, digits) if base else "No baseline poses stored in the predictions.\n",
+        "## Cost (Table 1 protocol, biloc_core.complexity)",
+        "",
+        markdown_costs(costs) if costs else "Not measured (`biloc experiment results --no-costs`).\n",
+    ]
+    if abl_rows:
+        text += [
+            "## Ablation: lambda1 / lambda2 (seed 0, average over the test drives)",
+            "",
+            "| run | lambda1 | lambda2 | position (m) | orientation (deg) |",
+            "|---|---|---|---|---|",
+            *[
+                f"| {a['run']} | {a['lambda1']:g} | {a['lambda2']:g} | {a['t_m']:.{digits}f} "
+                f"| {a['r_deg']:.{digits}f} |"
+                for a in abl_rows
+            ],
+            "",
+        ]
+    if plots:
+        text += ["## Trajectory plots", ""]
+        text += [f"- {run} / {seq}: [{png.name}]({os.path.relpath(png, md.parent)})" for run, seq, png in plots]
+        text.append("")
+    if missing:
+        text += ["## Missing", "", "Runs without test predictions yet: " + ", ".join(missing) + ".", ""]
+    text += ["## Deviations from the paper", "", *[f"- {d}" for d in DEVIATIONS], ""]
+    md.parent.mkdir(parents=True, exist_ok=True)
+    md.write_text("\n".join(text))
+    return {"accuracy": acc, "baselines": base, "ablation": abl_rows, "sequences": seqs, "missing": missing}
+
+
+def _lambdas(exp: Path, run: str, overrides: Sequence[str]) -> tuple[float, float]:
+    """aux.lambda1 / aux.lambda2 of a run: its stored config.yaml, else its overrides, else the schema defaults."""
+    import yaml
+
+    from biloc_core.config import AuxSection
+
+    cfg = exp / "runs" / run / "config.yaml"
+    if cfg.exists():
+        aux = (yaml.safe_load(cfg.read_text()) or {}).get("aux", {})
+        return float(aux.get("lambda1", AuxSection.lambda1)), float(aux.get("lambda2", AuxSection.lambda2))
+    l1, l2 = AuxSection.lambda1, AuxSection.lambda2
+    for o in overrides:
+        if o.startswith("aux.lambda1="):
+            l1 = float(o.split("=", 1)[1])
+        elif o.startswith("aux.lambda2="):
+            l2 = float(o.split("=", 1)[1])
+    return l1, l2

@@ -1,0 +1,386 @@
+"""The comparison plan (biloc_core.experiment): structure, dependencies, skipping / resuming, the pilot gate; and the
+results builder (biloc_core.results) on synthetic stored predictions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from biloc_core.cli import main
+from biloc_core.errors import ExperimentError
+from biloc_core.evaluate import Predictions
+from biloc_core.experiment import (
+    PROFILES,
+    Backend,
+    build_plan,
+    check_order,
+    estimate_minutes,
+    execute,
+    pilot_checks,
+    select,
+    step_status,
+    train_frames,
+)
+from biloc_core.geometry import quat_from_euler
+from biloc_core.results import DEVIATIONS, build_results
+
+from synthetic_drives import tiny_recipe, write_drive
+
+RECIPE = Path(__file__).resolve().parents[1] / "config" / "simtown.yaml"
+
+
+def rows(model: float, retrieval: float | None = None, meanpose: float | None = None) -> dict:
+    def tab(v: float) -> dict:
+        return {"sequences": {"val_00": {"mean_t_m": v}}, "average": {"mean_t_m": v, "mean_r_deg": 1.0}}
+
+    out = {"model (K=1)": tab(model)}
+    if retrieval is not None:
+        out["Scan Context retrieval"] = tab(retrieval)
+    if meanpose is not None:
+        out["mean training pose"] = tab(meanpose)
+    return out
+
+
+# --- plan -----------------------------------------------------------------------------------------------------------
+
+
+def test_plan_holds_the_comparison_in_dependency_order(tmp_path) -> None:
+    plan = build_plan(tmp_path, "standard", seeds=3)
+    names = [s.name for s in plan.steps]
+    check_order(plan.steps)  # every dependency earlier, names unique
+    trains = {s.run: s for s in plan.steps if s.kind == "train"}
+    assert set(trains) == {
+        "teacher",
+        "bhvit_s0",
+        "bhvit_s1",
+        "bhvit_s2",
+        "biloc_s0",
+        "biloc_s1",
+        "biloc_s2",
+        "reactnet",
+        "binaryvit",
+        "biloc_l1_0.4_l2_0.05",
+        "biloc_l1_1.6_l2_0.05",
+        "biloc_l1_0.8_l2_0",
+        "biloc_l1_0.8_l2_0.2",
+    }
+    # the pilot: teacher + seed-0 BHViT on the validation drives, before every other training run
+    assert plan.step("pilot").depends == ("eval/validation/teacher", "eval/validation/bhvit_s0")
+    assert names.index("pilot") < min(names.index(f"train/{r}") for r in ("reactnet", "binaryvit", "biloc_s0"))
+    for run in ("reactnet", "binaryvit", "bhvit_s1", "biloc_s2"):
+        assert "pilot" in trains[run].depends
+    assert "train/teacher" in trains["biloc_s1"].depends
+    # every run is scored on the test drives after the pilot
+    for run in trains:
+        ev = plan.step(f"eval/test/{run}")
+        assert ev.split == "test" and set(ev.depends) == {f"train/{run}", "pilot"}
+    # same data and epochs for all students; only BiLoc has the auxiliary objective with the teacher
+    std = PROFILES["standard"]
+    for run, s in trains.items():
+        epochs = std.teacher_epochs if run == "teacher" else std.student_epochs
+        assert f"train.epochs={epochs}" in s.overrides
+        assert ("aux.enabled=true" in s.overrides) == run.startswith("biloc")
+    assert f"train.teacher={(tmp_path / 'runs' / 'teacher').absolute()}" in trains["biloc_s0"].overrides
+    assert "model.preset=reactnet-t" in trains["reactnet"].overrides
+    assert {trains[f"bhvit_s{i}"].seed for i in range(3)} == {0, 1, 2}
+    # optional ablation runs are left out unless asked for; --only pulls in dependencies
+    default = {s.name for s in select(plan)}
+    assert "train/biloc_l1_0.4_l2_0.05" not in default and "eval/test/biloc_s2" in default
+    assert "train/biloc_l1_0.4_l2_0.05" in {s.name for s in select(plan, include_optional=True)}
+    only = [s.name for s in select(plan, ["biloc_s1"])]
+    assert only == [
+        "data",
+        "train/teacher",
+        "eval/validation/teacher",
+        "train/bhvit_s0",
+        "eval/validation/bhvit_s0",
+        "pilot",
+        "train/biloc_s1",
+        "eval/test/biloc_s1",
+    ]
+    with pytest.raises(ExperimentError, match="no such run"):
+        select(plan, ["resnet"])
+    one_seed = build_plan(tmp_path, "tiny", seeds=1, ablation=False)
+    assert [s.run for s in one_seed.steps if s.kind == "train"] == [
+        "teacher",
+        "bhvit_s0",
+        "reactnet",
+        "binaryvit",
+        "biloc_s0",
+    ]
+
+
+def test_check_order_rejects_a_dependency_after_its_step(tmp_path) -> None:
+    plan = build_plan(tmp_path, "tiny", seeds=1)
+    swapped = [plan.steps[1], plan.steps[0], *plan.steps[2:]]
+    with pytest.raises(ExperimentError, match="do not come before"):
+        check_order(swapped)
+
+
+# --- pilot checks ---------------------------------------------------------------------------------------------------
+
+
+def test_pilot_checks_pass_and_fail() -> None:
+    ok = pilot_checks(rows(2.0, retrieval=5.0, meanpose=40.0), rows(2.7))
+    assert ok["passed"] and [c["passed"] for c in ok["checks"]] == [True, True, True]
+    assert ok["errors_m"] == {"teacher": 2.0, "scan_context": 5.0, "mean_pose": 40.0, "bhvit": 2.7}
+    close = pilot_checks(rows(2.0, retrieval=5.0, meanpose=40.0), rows(2.5))  # 1.25x < 1.3x
+    assert not close["passed"] and [c["passed"] for c in close["checks"]] == [True, True, False]
+    bad = pilot_checks(rows(6.0, retrieval=5.0, meanpose=4.0), rows(9.0))
+    assert [c["passed"] for c in bad["checks"]] == [False, False, True]
+    nan = pilot_checks(rows(float("nan"), retrieval=5.0, meanpose=40.0), rows(9.0))
+    assert not nan["checks"][0]["passed"]
+    with pytest.raises(ExperimentError, match="no row 'Scan Context retrieval'"):
+        pilot_checks(rows(2.0), rows(3.0))
+
+
+# --- execution with a recording backend -----------------------------------------------------------------------------
+
+
+class FakeLab:
+    """Backend that records calls and writes the marker files the real calls would write."""
+
+    def __init__(self, errors_m: dict[str, float], interrupt: str | None = None) -> None:
+        self.calls: list[tuple] = []
+        self.errors_m = errors_m
+        self.interrupt = interrupt
+
+    def backend(self) -> Backend:
+        return Backend(simulate=self.simulate, train=self.train, evaluate=self.evaluate)
+
+    def simulate(self, preset: str, out: Path) -> None:
+        self.calls.append(("simulate", preset))
+        out.mkdir(parents=True)
+        for d in ("train_00", "val_00", "test_00"):
+            (out / d).mkdir()
+        doc = {"train": ["train_00"], "validation": ["val_00"], "test": ["test_00"]}
+        (out / "splits.yaml").write_text(yaml.safe_dump(doc))
+
+    def train(self, cfg, run_dir, resume=False):
+        run = Path(run_dir).name
+        self.calls.append(("train", run, resume, cfg))
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        (Path(run_dir) / "checkpoint.safetensors").write_bytes(b"x")
+        if run == self.interrupt:
+            self.interrupt = None
+            raise KeyboardInterrupt
+        return SimpleNamespace(epochs_done=cfg.train.epochs, global_step=10, best_val_t_m=1.0)
+
+    def evaluate(self, model, bags, out, train_bags=None, cache_dir=None):
+        run = Path(model).name
+        self.calls.append(("evaluate", run, Path(out).parent.name, tuple(bags), tuple(train_bags)))
+        Path(out).mkdir(parents=True, exist_ok=True)
+        e = self.errors_m
+        r = rows(e.get(run, 3.0), retrieval=e["retrieval"], meanpose=e["meanpose"])
+        (Path(out) / "results.json").write_text(json.dumps({"rows": r}))
+
+
+def test_execute_skips_done_steps_and_resumes_an_interrupted_run(tmp_path) -> None:
+    plan = build_plan(tmp_path / "exp", "tiny", seeds=2)
+    lab = FakeLab({"teacher": 2.0, "bhvit_s0": 3.0, "retrieval": 5.0, "meanpose": 40.0}, interrupt="binaryvit")
+    steps = select(plan)
+    with pytest.raises(KeyboardInterrupt):
+        execute(plan, steps, RECIPE, backend=lab.backend())
+    assert step_status(plan, plan.step("train/binaryvit")) == "partial"
+    assert step_status(plan, plan.step("train/reactnet")) == "done"
+    pilot = json.loads((tmp_path / "exp" / "pilot.json").read_text())
+    assert pilot["passed"] and pilot["errors_m"]["bhvit"] == 3.0
+    first = list(lab.calls)
+    assert first[0] == ("simulate", "tiny")
+    teacher_cfg = next(c[3] for c in first if c[:2] == ("train", "teacher"))
+    data = (tmp_path / "exp" / "data").absolute()
+    assert teacher_cfg.data.bags == [str(data / "train_00")] and teacher_cfg.data.val_bags == [str(data / "val_00")]
+    assert teacher_cfg.train.epochs == PROFILES["tiny"].teacher_epochs and teacher_cfg.train.stage == "teacher"
+    assert teacher_cfg.data.cache_dir == str((tmp_path / "exp" / "cache").absolute())
+    val = [c for c in first if c[0] == "evaluate" and c[2] == "validation"]
+    assert [c[1] for c in val] == ["teacher", "bhvit_s0"] and val[0][3] == (str(data / "val_00"),)
+    assert all(c[4] == (str(data / "train_00"),) for c in first if c[0] == "evaluate")
+
+    lab.calls.clear()
+    done = execute(plan, steps, RECIPE, backend=lab.backend())
+    trains = [c[1:3] for c in lab.calls if c[0] == "train"]
+    assert trains[0] == ("binaryvit", True)  # resumed from its checkpoint
+    assert [r for r, _ in trains] == ["binaryvit", "biloc_s0", "bhvit_s1", "biloc_s1"]
+    assert all(not resume for _, resume in trains[1:])
+    assert done["train/teacher"] == "skipped" and done["data"] == "skipped" and done["train/binaryvit"] == "resumed"
+    biloc = next(c[3] for c in lab.calls if c[:2] == ("train", "biloc_s1"))
+    assert biloc.aux.enabled and biloc.train.seed == 1 and biloc.model.preset == "biloc-t"
+    assert biloc.train.teacher == str((tmp_path / "exp" / "runs" / "teacher").absolute())
+
+    lab.calls.clear()
+    done = execute(plan, steps, RECIPE, backend=lab.backend())
+    assert lab.calls == [] and set(done.values()) == {"skipped"}
+    stored = json.loads((tmp_path / "exp" / "plan.json").read_text())
+    assert [s["name"] for s in stored["steps"]] == [s.name for s in plan.steps]
+
+
+def test_a_failed_pilot_stops_the_plan_unless_forced(tmp_path) -> None:
+    plan = build_plan(tmp_path / "exp", "tiny", seeds=1)
+    lab = FakeLab({"teacher": 2.0, "bhvit_s0": 2.2, "retrieval": 5.0, "meanpose": 40.0})  # BHViT only 1.1x
+    with pytest.raises(ExperimentError, match=r"binarization costs \(BHViT >= 1.3 x teacher"):
+        execute(plan, select(plan), RECIPE, backend=lab.backend())
+    assert not json.loads((tmp_path / "exp" / "pilot.json").read_text())["passed"]
+    assert not any(c[:2] == ("train", "reactnet") for c in lab.calls)
+    with pytest.raises(ExperimentError, match="--force"):  # a stored failed pilot still stops a rerun
+        execute(plan, select(plan), RECIPE, backend=lab.backend())
+    done = execute(plan, select(plan), RECIPE, backend=lab.backend(), force=True)
+    assert done["train/reactnet"] == "ran" and done["pilot"] == "skipped"
+
+
+def test_dry_run_prints_the_plan_and_status(tmp_path, capsys) -> None:
+    out = tmp_path / "exp"
+    (out / "runs" / "teacher").mkdir(parents=True)
+    (out / "runs" / "teacher" / "checkpoint.safetensors").write_bytes(b"x")
+    assert main(["experiment", "paper", "--preset", "tiny", "--out", str(out), "--seeds", "1", "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    teacher = next(line for line in lines if " train/teacher " in line)
+    assert teacher.startswith("* partial") and "train.stage=teacher" in teacher
+    assert next(line for line in lines if " data " in line).startswith("* pending")
+    assert next(line for line in lines if "train/biloc_l1_0.4_l2_0.05" in line).startswith("  pending")
+    assert not (out / "data").exists()  # a dry run writes nothing
+    assert "34 training frames, nominal, no data yet" in lines[-1]
+
+
+def test_estimates_follow_epochs_frames_and_throughput(tmp_path) -> None:
+    plan = build_plan(tmp_path, "standard", seeds=1)
+    frames, counted = train_frames(plan)
+    assert (frames, counted) == (2000, False)
+    # 20 epochs x 2,000 windows at 14.8 windows/s; the teacher 8 epochs at 3.37 windows/s
+    assert estimate_minutes(plan, plan.step("train/bhvit_s0"), frames) == pytest.approx(20 * 2000 / 14.8 / 60)
+    assert estimate_minutes(plan, plan.step("train/teacher"), frames) == pytest.approx(8 * 2000 / 3.37 / 60)
+    assert estimate_minutes(plan, plan.step("pilot"), frames) is None
+    tiny = build_plan(tmp_path / "t", "tiny", seeds=1)  # the step cap (4 x batch 16) bounds the windows per epoch
+    assert estimate_minutes(tiny, tiny.step("train/bhvit_s0"), 1000) == pytest.approx(2 * 64 / 14.8 / 60)
+
+
+# --- a real tiny plan slice: train + evaluate through the library ---------------------------------------------------
+
+
+@pytest.fixture
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_real_teacher_run_is_trained_evaluated_and_then_skipped(tmp_path, one_thread) -> None:
+    out = tmp_path / "exp"
+    data = out / "data"
+    write_drive(data / "train_00", 24)
+    write_drive(data / "val_00", 20, x0=2.0)
+    write_drive(data / "test_00", 20, x0=4.0)
+    (data / "splits.yaml").write_text(
+        yaml.safe_dump({"train": ["train_00"], "validation": ["val_00"], "test": ["test_00"]})
+    )
+    recipe = tiny_recipe([], epochs=1, max_steps_per_epoch=2)
+    del recipe["data"]["bags"]
+    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(recipe))
+    plan = build_plan(
+        out, "tiny", seeds=1, extra=["train.epochs=1", "train.max_steps_per_epoch=2", "train.val_every=0"]
+    )
+    steps = [plan.step("data"), plan.step("train/teacher"), plan.step("eval/validation/teacher")]
+    done = execute(plan, steps, tmp_path / "tiny.yaml", eval_kwargs={"ddim_steps": 2})
+    assert done == {"data": "skipped", "train/teacher": "ran", "eval/validation/teacher": "ran"}
+    assert json.loads((out / "runs" / "teacher" / "finished.json").read_text())["epochs"] == 1
+    res = json.loads((out / "eval" / "validation" / "teacher" / "results.json").read_text())
+    assert {"model (K=1)", "mean training pose", "Scan Context retrieval"} <= set(res["rows"])
+    assert (out / "eval" / "validation" / "teacher" / "predictions" / "val_00.npz").exists()
+    again = execute(plan, steps, tmp_path / "tiny.yaml")
+    assert set(again.values()) == {"skipped"}
+
+
+# --- results builder ------------------------------------------------------------------------------------------------
+
+
+def write_predictions(path: Path, name: str, t_err: np.ndarray, yaw_err_deg: np.ndarray, baselines: bool) -> None:
+    """Predictions whose position errors are ``t_err`` (m, along x) and orientation errors ``yaw_err_deg``."""
+    n = len(t_err)
+    t_gt = np.column_stack([np.arange(n, dtype=np.float64), np.zeros(n), np.zeros(n)])
+    q_gt = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    t_hat = t_gt + np.column_stack([t_err, np.zeros(n), np.zeros(n)])
+    q_hat = np.stack([quat_from_euler(0.0, 0.0, np.radians(y)) for y in yaw_err_deg])
+    extra = {}
+    if baselines:
+        extra = {
+            "t_meanpose": t_gt + 10.0 / np.sqrt(3.0),
+            "q_meanpose": q_gt.copy(),
+            "t_retrieval": t_gt + np.array([4.0, 0.0, 0.0]),
+            "q_retrieval": q_gt.copy(),
+        }
+    p = Predictions(name, np.arange(n), np.arange(n, dtype=np.int64), t_gt, q_gt, t_hat[:, None], q_hat[:, None], extra)
+    path.mkdir(parents=True, exist_ok=True)
+    p.save_npz(path / f"{name}.npz")
+
+
+def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> None:
+    exp = tmp_path / "exp"
+    plan = build_plan(exp, "tiny", seeds=2)
+    exp.mkdir()
+    (exp / "plan.json").write_text(json.dumps(plan.to_dict()))
+    rng = np.random.default_rng(0)
+    truth: dict[str, dict[str, tuple[float, float]]] = {}
+    for run in ("teacher", "bhvit_s0", "bhvit_s1", "biloc_s0", "biloc_s1", "biloc_l1_0.4_l2_0.05"):
+        truth[run] = {}
+        for seq in ("test_00", "test_01"):
+            te = rng.uniform(0.5, 3.0, 15)
+            ye = rng.uniform(0.5, 5.0, 15)
+            write_predictions(exp / "eval" / "test" / run / "predictions", seq, te, ye, baselines=run == "teacher")
+            truth[run][seq] = (te.mean(), ye.mean())
+    (exp / "eval" / "test" / "teacher" / "plots").mkdir()
+    (exp / "eval" / "test" / "teacher" / "plots" / "trajectory_test_00.png").write_bytes(b"png")
+    md = tmp_path / "docs" / "RESULTS.md"
+    costs = {"bhvit-t": {"params_m": 0.05, "ops_g": 0.002, "memory_mb": 0.2, "scan_ops_g": 0.001}}
+    res = build_results(exp, md, "abc123", costs)
+
+    assert res["sequences"] == ["test_00", "test_01"]
+    acc = res["accuracy"]
+    bh = acc["BHViT"]
+    seq_t = [truth["bhvit_s0"]["test_01"][0], truth["bhvit_s1"]["test_01"][0]]
+    assert bh["test_01"]["t_m"] == pytest.approx(np.mean(seq_t), abs=1e-6)
+    assert bh["test_01"]["t_std"] == pytest.approx(np.std(seq_t, ddof=1), abs=1e-6)
+    avg_r = [np.mean([truth[r][s][1] for s in ("test_00", "test_01")]) for r in ("biloc_s0", "biloc_s1")]
+    assert acc["BiLoc (BHViT + aux)"]["average"]["r_deg"] == pytest.approx(np.mean(avg_r), abs=1e-5)
+    assert acc["BiLoc (BHViT + aux)"]["average"]["seeds"] == 2
+    t_teacher = acc["DiffLoc teacher (real-valued)"]["average"]
+    assert t_teacher["t_std"] is None and t_teacher["seeds"] == 1
+    assert "ReActNet" not in acc and set(res["missing"]) == {"reactnet", "binaryvit"}
+    assert res["baselines"]["mean training pose"]["average"]["t_m"] == pytest.approx(10.0)
+    assert res["baselines"]["Scan Context retrieval"]["test_00"]["t_m"] == pytest.approx(4.0)
+    abl = {a["run"]: a for a in res["ablation"]}
+    assert abl["biloc_l1_0.4_l2_0.05"]["lambda1"] == 0.4 and abl["biloc_s0"]["lambda1"] == 0.8
+    want = np.mean([truth["biloc_l1_0.4_l2_0.05"][s][0] for s in ("test_00", "test_01")])
+    assert abl["biloc_l1_0.4_l2_0.05"]["t_m"] == pytest.approx(want, abs=1e-6)
+
+    text = md.read_text()
+    assert "`abc123`" in text and "## Deviations from the paper" in text
+    assert all(d in text for d in DEVIATIONS)
+    m, s = np.mean(seq_t), np.std(seq_t, ddof=1)
+    assert f"{m:.2f} ± {s:.2f} m" in text
+    assert "| bhvit-t | 0.050 | 0.0020 | 0.200 | 0.0010 | 3.01 / 0.17 |" in text
+    assert "No pilot result" in text
+    assert "](../exp/eval/test/teacher/plots/trajectory_test_00.png)" in text
+    assert "| biloc_l1_0.4_l2_0.05 | 0.4 | 0.05 |" in text
+
+
+def test_results_state_a_failed_pilot(tmp_path) -> None:
+    exp = tmp_path / "exp"
+    exp.mkdir()
+    (exp / "plan.json").write_text(json.dumps(build_plan(exp, "tiny", seeds=1).to_dict()))
+    pilot = pilot_checks(rows(2.0, retrieval=5.0, meanpose=40.0), rows(2.2))
+    (exp / "pilot.json").write_text(json.dumps(pilot))
+    res = build_results(exp, exp / "RESULTS.md", None)
+    text = (exp / "RESULTS.md").read_text()
+    assert "FAILED (the plan was forced on)" in text and "2.20 m vs 2.60 m: FAIL" in text
+    assert "`unknown`" in text and "Not measured" in text and len(res["missing"]) == 5
+
+
+def test_results_cli_needs_a_plan(tmp_path, capsys) -> None:
+    assert main(["experiment", "results", "--out", str(tmp_path), "--no-costs"]) == 2
+    assert "no experiment plan" in capsys.readouterr().err
