@@ -4,7 +4,8 @@
  * Same semantics as the NumPy reference in biloc_core/projection.py:
  *   depth = |xyz| + 1e-5; u = floor((pi - atan2(y, x)) * W / (2 pi)) clamped to [0, W-1];
  *   v = ring_rows[ring] (ring mode; rings outside the table are dropped) or
- *       floor((up - asin(z / depth)) * H / (up - down)) clamped to [0, H-1] (fov mode);
+ *       floor((up - asin(z / depth)) * H / (up - down)) clamped to [0, H-1] (fov mode; found by comparing z / depth
+ *       with the sines of the row boundaries, no asin);
  *   the nearest point wins its pixel (on equal depth the first point in input order);
  *   channels [range, x, y, z, intensity], optionally (c - mean) / std, empty pixels 0, mask 1 where a point landed.
  *
@@ -71,7 +72,7 @@ static void release(Py_buffer *views, int n) {
 static Py_ssize_t project_kernel(const float *xyz, const float *inten, const int32_t *ring, const int32_t *ring_rows,
                                  Py_ssize_t n_rings, Py_ssize_t n, int h, int w, float up, float down,
                                  const float *mean, const float *std, int normalise, float *image, uint8_t *mask,
-                                 int32_t *best) {
+                                 int32_t *best, const float *row_sin) {
     const Py_ssize_t hw = (Py_ssize_t)h * w;
     float *best_depth = image; /* channel 0 doubles as the depth buffer until the output pass */
     for (Py_ssize_t p = 0; p < hw; p++) {
@@ -79,7 +80,6 @@ static Py_ssize_t project_kernel(const float *xyz, const float *inten, const int
         best_depth[p] = INFINITY;
     }
     const float u_scale = (float)w / (2.0f * (float)M_PI);
-    const float v_scale = (float)h / (up - down);
     Py_ssize_t dropped = 0;
     for (Py_ssize_t i = 0; i < n; i++) {
         const float x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
@@ -95,9 +95,17 @@ static Py_ssize_t project_kernel(const float *xyz, const float *inten, const int
             }
             v = ring_rows[r];
         } else {
-            /* pitch = asin(z / |xyz|) = atan2(z, |xy|) */
-            v = (int)((up - fast_atan2f(z, sqrtf(x * x + y * y))) * v_scale);
-            v = v < 0 ? 0 : (v >= h ? h - 1 : v);
+            /* v = floor((up - asin(z / d)) * H / (up - down)), clamped: the number of row boundaries the point lies
+             * below. asin is monotonic, so compare sin(pitch) = z / d with the boundaries' sines (binary search). */
+            const float sp = z / d;
+            /* branch-free lower bound: the answer stays in [lo, lo + n] */
+            int lo = 0, n = h - 1;
+            while (n > 1) {
+                const int half = n / 2;
+                lo = row_sin[lo + half - 1] > sp ? lo + half : lo;
+                n -= half;
+            }
+            v = lo + (n == 1 && row_sin[lo] > sp);
         }
         const Py_ssize_t p = (Py_ssize_t)v * w + u;
         if (d < best_depth[p]) {
@@ -154,13 +162,28 @@ static PyObject *py_project(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "ring mode needs ring values");
         return NULL;
     }
+    /* fov rows: sin of the pitch at the lower edge of rows 0 .. H-2 (decreasing), computed in double */
+    float *row_sin = NULL;
+    if (!v[3].buf) {
+        row_sin = (float *)PyMem_Malloc((size_t)(h > 1 ? h - 1 : 1) * sizeof(float));
+        if (!row_sin) {
+            release(v, 9);
+            return PyErr_NoMemory();
+        }
+        for (int k = 1; k < h; k++) {
+            double p = (double)up - (double)k * ((double)up - (double)down) / (double)h;
+            p = p > M_PI / 2 ? M_PI / 2 : (p < -M_PI / 2 ? -M_PI / 2 : p);
+            row_sin[k - 1] = (float)sin(p);
+        }
+    }
     Py_ssize_t dropped;
     Py_BEGIN_ALLOW_THREADS
     dropped = project_kernel((const float *)v[0].buf, (const float *)v[1].buf, (const int32_t *)v[2].buf,
                              (const int32_t *)v[3].buf, v[3].len / (Py_ssize_t)sizeof(int32_t), n, h, w, up, down,
                              (const float *)v[4].buf, (const float *)v[5].buf, normalise, (float *)v[6].buf,
-                             (uint8_t *)v[7].buf, (int32_t *)v[8].buf);
+                             (uint8_t *)v[7].buf, (int32_t *)v[8].buf, row_sin);
     Py_END_ALLOW_THREADS
+    PyMem_Free(row_sin);
     release(v, 9);
     return PyLong_FromSsize_t(dropped);
 }
