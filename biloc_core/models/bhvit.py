@@ -46,8 +46,7 @@ from biloc_core.binary.layers import (
 )
 from biloc_core.binary.quantizers import RPReLU, make_input_binarizer
 from biloc_core.errors import ConfigError
-from biloc_core.models.binaryvit import _per_stage
-from biloc_core.models.reactnet_vit import check_image, token_grid
+from biloc_core.models.binaryvit import PyramidBackbone, _per_stage
 
 
 def shift_mean_w(grid: torch.Tensor, k: int) -> torch.Tensor:
@@ -275,7 +274,7 @@ class MSMHABlock(nn.Module):
         return x + self.mlp(n) + self.shifts(n)
 
 
-class BHViT(nn.Module):
+class BHViT(PyramidBackbone):
     """BHViT backbone: range image (B, C_in, H, W) -> one real feature per frame (B, dims[-1]).
 
     Layout: real stem Conv2d(C_in, dims[0], patch, stride=patch) -> norm -> GELU + learned position embedding;
@@ -297,6 +296,8 @@ class BHViT(nn.Module):
         real_merging: real patch merging (``--some-fp``, default) or binary; layerscale_init: 0.1; dropout.
     Attribute ``feature_dim`` = dims[-1].
     """
+
+    stem_gelu = True
 
     def __init__(
         self,
@@ -327,17 +328,7 @@ class BHViT(nn.Module):
         heads = _per_stage("heads", heads, n)
         mlp_dims = _per_stage("mlp_dims", mlp_dims, n)
         windows = [(int(w[0]), int(w[1])) for w in _per_stage("windows", windows, n)]
-        self.in_channels = in_channels
-        self.image_hw = (int(image_hw[0]), int(image_hw[1]))
-        hw = token_grid(self.image_hw, (int(patch[0]), int(patch[1])))
-        self.feature_dim = int(dims[-1])
-        self.stem = nn.Conv2d(in_channels, dims[0], kernel_size=tuple(patch), stride=tuple(patch))
-        self.stem_norm = TokenNorm(dims[0], norm)
-        self.pos_embed = nn.Parameter(torch.zeros(1, hw[0] * hw[1], dims[0]))
-        nn.init.trunc_normal_(self.pos_embed, std=0.02)
-        self.grids: list[tuple[int, int]] = []
-        self.stages = nn.ModuleList()
-        self.merges = nn.ModuleList()
+        hw = self._init_pyramid(in_channels, image_hw, patch, dims, norm)
         for s in range(n):
             self.grids.append(hw)
             if s < conv_stages:
@@ -384,14 +375,3 @@ class BHViT(nn.Module):
                 hw = (hw[0] // 2, hw[1] // 2)
         self.norm = TokenNorm(self.feature_dim, norm)
         self.pool = FramePooling(self.feature_dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x (B, C_in, H, W) normalised range image -> (B, dims[-1]) feature."""
-        check_image(x, self.in_channels, self.image_hw)
-        t = F.gelu(self.stem_norm(grid_to_tokens(self.stem(x)))) + self.pos_embed
-        for s, blocks in enumerate(self.stages):
-            for block in blocks:
-                t = block(t)
-            if s < len(self.merges):
-                t = self.merges[s](t)
-        return self.pool(self.norm(t))

@@ -113,7 +113,47 @@ def _per_stage(name: str, values: Sequence, n: int) -> list:
     return list(values)
 
 
-class BinaryViT(nn.Module):
+class PyramidBackbone(nn.Module):
+    """The skeleton the pyramid students (BinaryViT, BHViT) share: a real patch stem Conv2d(C_in, dims[0], patch,
+    stride=patch) -> token norm (-> GELU when ``stem_gelu``) + learned position embedding; ``stages`` of blocks with
+    ``merges`` between them; a real final ``norm`` and the DiffLoc frame ``pool`` (both set by the subclass).
+    Input (B, C_in, H, W) normalised range image, output (B, dims[-1]) feature."""
+
+    stem_gelu = False
+
+    def _init_pyramid(
+        self, in_channels: int, image_hw: Sequence[int], patch: Sequence[int], dims: Sequence[int], norm: str
+    ) -> tuple[int, int]:
+        """Create the stem and the empty stage lists; returns the first token grid (h, w)."""
+        self.in_channels = in_channels
+        self.image_hw = (int(image_hw[0]), int(image_hw[1]))
+        hw = token_grid(self.image_hw, (int(patch[0]), int(patch[1])))
+        self.feature_dim = int(dims[-1])
+        self.stem = nn.Conv2d(in_channels, dims[0], kernel_size=tuple(patch), stride=tuple(patch))
+        self.stem_norm = TokenNorm(dims[0], norm)
+        self.pos_embed = nn.Parameter(torch.zeros(1, hw[0] * hw[1], dims[0]))
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        self.grids: list[tuple[int, int]] = []
+        self.stages = nn.ModuleList()
+        self.merges = nn.ModuleList()
+        return hw
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, C_in, H, W) normalised range image -> (B, dims[-1]) feature."""
+        check_image(x, self.in_channels, self.image_hw)
+        t = self.stem_norm(grid_to_tokens(self.stem(x)))
+        if self.stem_gelu:
+            t = F.gelu(t)
+        t = t + self.pos_embed
+        for s, blocks in enumerate(self.stages):
+            for block in blocks:
+                t = block(t)
+            if s < len(self.merges):
+                t = self.merges[s](t)
+        return self.pool(self.norm(t))
+
+
+class BinaryViT(PyramidBackbone):
     """BinaryViT backbone: range image (B, C_in, H, W) -> one real feature per frame (B, dims[-1]).
 
     Layout: real stem Conv2d(C_in, dims[0], patch, stride=patch) + norm + learned position embedding;
@@ -165,17 +205,7 @@ class BinaryViT(nn.Module):
         heads = _per_stage("heads", heads, n)
         mlp_dims = _per_stage("mlp_dims", mlp_dims, n)
         kv_reductions = [(int(r[0]), int(r[1])) for r in _per_stage("kv_reductions", kv_reductions, n)]
-        self.in_channels = in_channels
-        self.image_hw = (int(image_hw[0]), int(image_hw[1]))
-        hw = token_grid(self.image_hw, (int(patch[0]), int(patch[1])))
-        self.feature_dim = int(dims[-1])
-        self.stem = nn.Conv2d(in_channels, dims[0], kernel_size=tuple(patch), stride=tuple(patch))
-        self.stem_norm = TokenNorm(dims[0], norm)
-        self.pos_embed = nn.Parameter(torch.zeros(1, hw[0] * hw[1], dims[0]))
-        nn.init.trunc_normal_(self.pos_embed, std=0.02)
-        self.grids: list[tuple[int, int]] = []
-        self.stages = nn.ModuleList()
-        self.merges = nn.ModuleList()
+        hw = self._init_pyramid(in_channels, image_hw, patch, dims, norm)
         for s in range(n):
             rh, rw = kv_reductions[s]
             if hw[0] % rh or hw[1] % rw:
@@ -210,14 +240,3 @@ class BinaryViT(nn.Module):
                 hw = (hw[0] // 2, hw[1] // 2)
         self.norm = TokenNorm(self.feature_dim, norm)
         self.pool = FramePooling(self.feature_dim)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x (B, C_in, H, W) normalised range image -> (B, dims[-1]) feature."""
-        check_image(x, self.in_channels, self.image_hw)
-        t = self.stem_norm(grid_to_tokens(self.stem(x))) + self.pos_embed
-        for s, blocks in enumerate(self.stages):
-            for block in blocks:
-                t = block(t)
-            if s < len(self.merges):
-                t = self.merges[s](t)
-        return self.pool(self.norm(t))
