@@ -8,7 +8,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.biloc-installed
 NATIVE := $(VENV)/.biloc-native
-NATIVE_SRC := biloc_core/_projection.c $(wildcard biloc_core/kernels/*.c biloc_core/kernels/csrc/*.c biloc_core/kernels/csrc/*.h)
+NATIVE_SRC := biloc_core/_projection.c biloc_core/binary/_attnquant.c $(wildcard biloc_core/kernels/*.c biloc_core/kernels/csrc/*.c biloc_core/kernels/csrc/*.h)
 
 .PHONY: venv test lint clean ctest ctest-aarch64 cross-tools
 

@@ -17,6 +17,7 @@ BITKERNELS = Extension(
     depends=sorted(glob("biloc_core/kernels/csrc/*.h")),
     extra_compile_args=["-O3", "-std=c99", "-ffp-contract=off", "-fno-strict-aliasing"],
     extra_link_args=["-pthread"],
+    libraries=["m"],
 )
 
 # Single-pass range-image projection; biloc_core/projection.py holds its NumPy reference and falls back to it.
@@ -24,12 +25,22 @@ PROJECTION = Extension(
     "biloc_core._projection", ["biloc_core/_projection.c"], extra_compile_args=["-O3", "-std=c99"], libraries=["m"]
 )
 
+# One-pass forward / backward of the attention-matrix quantizers for training; quantizers.py holds the torch reference.
+# -fno-trapping-math lets gcc turn the selects into vector blends (values unchanged; only FP exception flags differ),
+# -ffp-contract=off keeps the float32 arithmetic in torch's order (no FMA), so the forward is bit-equal.
+ATTNQUANT = Extension(
+    "biloc_core.binary._attnquant",
+    ["biloc_core/binary/_attnquant.c"],
+    extra_compile_args=["-O3", "-std=c99", "-ffp-contract=off", "-fno-trapping-math"],
+    libraries=["m"],
+)
+
 setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["biloc_core", "biloc_core.*", "biloc_ros", "biloc_ros.*"]),
     package_data={"biloc_core": ["py.typed"], "biloc_core.kernels": ["csrc/*.c", "csrc/*.h", "csrc/Makefile"]},
-    ext_modules=[BITKERNELS, PROJECTION],
+    ext_modules=[BITKERNELS, PROJECTION, ATTNQUANT],
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

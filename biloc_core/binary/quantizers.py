@@ -10,11 +10,17 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from biloc_core.errors import ConfigError
+
+try:  # one-pass C loops of the attention quantizers (built by setup.py); the torch forms below are the fallback
+    from biloc_core.binary import _attnquant
+except ImportError:  # pragma: no cover - a source tree without the built extension
+    _attnquant = None
 
 #: Weight binarizer modes accepted by :func:`binarize_weight` and the binary layers.
 WEIGHT_MODES: tuple[str, ...] = ("eq2", "ste", "centred")
@@ -265,27 +271,59 @@ def binarize_weight(w: torch.Tensor, mode: str = "ste") -> torch.Tensor:
     return _SignWithScale.apply(w, rho, mode == "eq2")
 
 
+def _native_ok(*tensors: torch.Tensor) -> bool:
+    """Whether the one-pass C quantizers (``biloc_core.binary._attnquant``) can take these tensors."""
+    return _attnquant is not None and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+
+
+def _buffer(t: torch.Tensor) -> np.ndarray:
+    """A C-contiguous NumPy view of a CPU tensor (a copy only where ``t`` is not contiguous)."""
+    return t.detach().contiguous().numpy()
+
+
+def bit_quant_forward_reference(a: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """Torch form of :class:`BitAttentionQuantizer`'s forward (the C path's reference)."""
+    return torch.round(a / alpha).clamp(0.0, 1.0) * alpha
+
+
+def bit_quant_backward_reference(
+    a: torch.Tensor, alpha: torch.Tensor, grad_out: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Torch form of :class:`BitAttentionQuantizer`'s backward: (dL/da, dL/dalpha)."""
+    q = a / alpha
+    big = (q > 1).to(grad_out.dtype)
+    middle = ((q >= 0) & (q <= 1)).to(grad_out.dtype)
+    grad_alpha = ((middle * (torch.round(q) - q) + big) * grad_out).sum().reshape(alpha.shape)
+    return middle * grad_out, grad_alpha
+
+
 class BitAttentionQuantizer(torch.autograd.Function):
     """BinaryViT's 1-bit attention quantizer (BiT): forward ``round(A / alpha).clamp(0, 1) * alpha``.
 
     Pseudo-gradient with q = A / alpha: ``dL/dA = dL/dy * [0 <= q <= 1]``;
     ``dL/dalpha = sum dL/dy * ([0 <= q <= 1] * (round(q) - q) + [q > 1])``.
+    float32 CPU tensors go through one-pass C loops (``_attnquant.c``: forward bit-equal to the torch form,
+    dL/dalpha summed in double); others through :func:`bit_quant_forward_reference` / ``..._backward_reference``.
     Source: Phuoc-Hoan-Le/BinaryViT ``transformer/utils_quant.py`` ``BiTBinaryQuantizer``.
     """
 
     @staticmethod
     def forward(ctx: torch.autograd.function.FunctionCtx, a: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(a, alpha)
-        return torch.round(a / alpha).clamp(0.0, 1.0) * alpha
+        if not _native_ok(a, alpha):
+            return bit_quant_forward_reference(a, alpha)
+        out = torch.empty(a.shape, dtype=a.dtype)
+        _attnquant.bit_forward(_buffer(a), float(alpha), out.numpy())
+        return out
 
     @staticmethod
     def backward(ctx: torch.autograd.function.FunctionCtx, grad_out: torch.Tensor):
         a, alpha = ctx.saved_tensors
-        q = a / alpha
-        big = (q > 1).to(grad_out.dtype)
-        middle = ((q >= 0) & (q <= 1)).to(grad_out.dtype)
-        grad_alpha = ((middle * (torch.round(q) - q) + big) * grad_out).sum().reshape(alpha.shape)
-        return middle * grad_out, grad_alpha
+        if not _native_ok(a, alpha, grad_out):
+            return bit_quant_backward_reference(a, alpha, grad_out)
+        grad_a = torch.empty(a.shape, dtype=a.dtype)
+        acc = _attnquant.bit_backward(_buffer(a), float(alpha), _buffer(grad_out), grad_a.numpy())
+        return grad_a, torch.tensor(acc, dtype=alpha.dtype).reshape(alpha.shape)
 
 
 class OneBitAttentionQuantizer(nn.Module):
@@ -333,6 +371,54 @@ def _grad_scale(x: torch.Tensor, scale: float) -> torch.Tensor:
 def _round_pass(x: torch.Tensor) -> torch.Tensor:
     """Forward round(x); backward identity (straight-through)."""
     return (torch.round(x) - x).detach() + x
+
+
+def two_bit_quant_reference(a: torch.Tensor, alpha: torch.Tensor, zp: torch.Tensor) -> torch.Tensor:
+    """Torch (autograd) form of the 2-bit quantizer: ``clamp(round_ste(3 a / alpha_h + zp_h), 0, 3) * alpha_h``.
+
+    a: (B, heads, N, M); alpha, zp: (heads,). The reference of :class:`_TwoBitQuant` and its fallback.
+    """
+    alpha, zp = alpha.view(1, -1, 1, 1), zp.view(1, -1, 1, 1)
+    q = _round_pass(3 * a / alpha + zp).clamp(0, TwoBitAttentionQuantizer.levels_max)
+    return q * alpha
+
+
+class _TwoBitQuant(torch.autograd.Function):
+    """:func:`two_bit_quant_reference` as one-pass C loops (float32 CPU; forward bit-equal, gradients to rounding).
+
+    Backward with x = 3 a, r = round(x / alpha_h + zp_h), in = [0 <= r <= 3], c = clamp(r, 0, 3):
+    ``dL/da = 3 g in``, ``dL/dalpha_h = sum g (c - in x / alpha_h)``, ``dL/dzp_h = sum g alpha_h in``.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: torch.autograd.function.FunctionCtx, a: torch.Tensor, alpha: torch.Tensor, zp: torch.Tensor
+    ) -> torch.Tensor:
+        ctx.save_for_backward(a, alpha, zp)
+        heads, inner = a.shape[1], a.shape[2] * a.shape[3]
+        out = torch.empty(a.shape, dtype=a.dtype)
+        _attnquant.two_forward(_buffer(a), heads, inner, _buffer(alpha), _buffer(zp), out.numpy())
+        return out
+
+    @staticmethod
+    def backward(ctx: torch.autograd.function.FunctionCtx, grad_out: torch.Tensor):
+        a, alpha, zp = ctx.saved_tensors
+        heads, inner = a.shape[1], a.shape[2] * a.shape[3]
+        grad_a = torch.empty(a.shape, dtype=a.dtype)
+        grad_alpha = np.zeros(heads, dtype=np.float64)
+        grad_zp = np.zeros(heads, dtype=np.float64)
+        _attnquant.two_backward(
+            _buffer(a),
+            heads,
+            inner,
+            _buffer(alpha),
+            _buffer(zp),
+            _buffer(grad_out),
+            grad_a.numpy(),
+            grad_alpha,
+            grad_zp,
+        )
+        return grad_a, torch.from_numpy(grad_alpha).to(alpha.dtype), torch.from_numpy(grad_zp).to(zp.dtype)
 
 
 class TwoBitAttentionQuantizer(nn.Module):
@@ -383,13 +469,14 @@ class TwoBitAttentionQuantizer(nn.Module):
     def forward(self, a: torch.Tensor) -> torch.Tensor:
         """a: (B, heads, N, M) probabilities -> quantized (B, heads, N, M) values ``q * alpha``."""
         self._check(a)
-        x = 3 * a
-        self._maybe_init(x)
-        g = self.num_heads / math.sqrt(x.numel() * self.levels_max)
-        alpha = _grad_scale(self.alpha, g).clamp_min(1e-5).view(1, -1, 1, 1)
-        zp = _grad_scale(self.zero_point, g).view(1, -1, 1, 1)
-        q = _round_pass(x / alpha + zp).clamp(0, self.levels_max)
-        return q * alpha
+        if self.training and not bool(self.initialized):
+            self._maybe_init(3 * a)
+        g = self.num_heads / math.sqrt(a.numel() * self.levels_max)
+        alpha = _grad_scale(self.alpha, g).clamp_min(1e-5)
+        zp = _grad_scale(self.zero_point, g)
+        if _native_ok(a, alpha, zp):
+            return _TwoBitQuant.apply(a, alpha, zp)
+        return two_bit_quant_reference(a, alpha, zp)
 
     @torch.no_grad()
     def levels(self, a: torch.Tensor) -> torch.Tensor:
