@@ -81,13 +81,14 @@ ABLATION_GRID: tuple[tuple[float, float], ...] = ((0.4, 0.05), (1.6, 0.05), (0.8
 
 
 #: Training throughput (windows/s, fp32, one thread, loaded 2-core machine; docs/BENCHMARKS.md "Training throughput
-#: per preset") used for the plan's time estimates. The teacher entry is diffloc-t with the patch stem.
+#: per preset") used for the plan's time estimates. The teacher entry is diffloc-t with the patch stem; reactnet and
+#: biloc as re-measured after the one-pass attention quantizers (load ~3.5; the others at load 3-7 before).
 WINDOWS_PER_S: dict[str, float] = {
     "teacher": 3.37,
-    "reactnet": 0.9,
+    "reactnet": 1.95,
     "binaryvit": 14.7,
     "bhvit": 14.8,
-    "biloc": 7.1,
+    "biloc": 8.7,
 }
 
 #: Nominal training frames (= windows per epoch) per sim-town preset when no data is there yet to count.

@@ -6,8 +6,10 @@ Usage: ``python -m biloc_core.benchmarks.train [--presets diffloc-t bhvit-t ...]
 One timed step = what :func:`biloc_core.train.train` does per step: encode the distinct frames of a batch of
 windows once (3 frames per window; random windows of a large drive share almost no frames, so U = 3 B), gather
 the window features, DiffLoc's loss (+ the auxiliary objective against random 384-d teacher tokens with
-``--aux``), backward, gradient clipping, AdamW. Inputs are random 5 x 32 x 512 images (the cost does not depend
-on the values). The first step (allocation, oneDNN primitive creation) is not timed.
+``--aux``), backward, gradient clipping, AdamW. ``--compare-quantizers`` alternates steps with the attention
+quantizers' torch forms and their C loops (``biloc_core/binary/_attnquant.c``) in one process. Inputs are random
+5 x 32 x 512 images (the cost does not depend on the values). The first step (allocation, oneDNN primitive
+creation) is not timed.
 """
 
 from __future__ import annotations
@@ -16,15 +18,16 @@ import argparse
 import json
 import platform
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
 
 
-def time_steps(
-    preset: str, batch: int, repeats: int, bf16: bool, aux: bool, seed: int = 0, backbone: dict | None = None
-) -> float:
-    """Median seconds per training step (``backbone``: keyword arguments overriding the preset's backbone)."""
+def make_step(
+    preset: str, batch: int, bf16: bool, aux: bool, seed: int = 0, backbone: dict | None = None
+) -> Callable[[], None]:
+    """A closure running one training step of ``preset`` on fixed random inputs (see the module docstring)."""
     from biloc_core.models.registry import ModelConfig, build_model, get_config
     from biloc_core.objectives import AuxiliaryObjective
     from biloc_core.optim import build_adamw
@@ -50,18 +53,52 @@ def time_steps(
             "t_frames": torch.cumsum(torch.rand(3 * batch, 3, generator=g), 0),
             "q_frames": torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(3 * batch, 1),
         }
-    times = []
-    for i in range(repeats + 1):
-        t0 = time.perf_counter()
+
+    def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             out = module(images, inverse, poses, tt, noise, **kw)
         opt.zero_grad(set_to_none=True)
         out["total"].backward()
         torch.nn.utils.clip_grad_norm_(module.parameters(), 1.0)
         opt.step()
+
+    return step
+
+
+def time_steps(
+    preset: str, batch: int, repeats: int, bf16: bool, aux: bool, seed: int = 0, backbone: dict | None = None
+) -> float:
+    """Median seconds per training step (``backbone``: keyword arguments overriding the preset's backbone)."""
+    step = make_step(preset, batch, bf16, aux, seed, backbone)
+    times = []
+    for i in range(repeats + 1):
+        t0 = time.perf_counter()
+        step()
         if i:
             times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def compare_quantizer_paths(preset: str, batch: int, repeats: int) -> tuple[float, float]:
+    """Median s/step with the attention quantizers' torch forms and with their C loops, alternated in one process."""
+    from biloc_core.binary import quantizers
+
+    native = quantizers._attnquant
+    if native is None:
+        raise RuntimeError("biloc_core.binary._attnquant is not built: nothing to compare")
+    step = make_step(preset, batch, False, False)
+    times: dict[bool, list[float]] = {False: [], True: []}
+    try:
+        for i in range(repeats + 1):
+            for use_c in (False, True):
+                quantizers._attnquant = native if use_c else None
+                t0 = time.perf_counter()
+                step()
+                if i:
+                    times[use_c].append(time.perf_counter() - t0)
+    finally:
+        quantizers._attnquant = native
+    return float(np.median(times[False])), float(np.median(times[True]))
 
 
 def model_hw(preset: str) -> tuple[int, int]:
@@ -85,9 +122,21 @@ def main(argv: list[str] | None = None) -> int:
         metavar="KEY=VALUE",
         help="override backbone arguments, e.g. stem=patch (values parsed as YAML)",
     )
+    p.add_argument(
+        "--compare-quantizers",
+        action="store_true",
+        help="time the attention quantizers' torch forms against their C loops, alternated step by step",
+    )
     p.add_argument("--json", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.compare_quantizers:
+        print("| preset | torch quantizers s/step | C quantizers s/step | speed-up |")
+        print("|---|---|---|---|")
+        for preset in args.presets:
+            t_torch, t_c = compare_quantizer_paths(preset, args.batch, args.repeats)
+            print(f"| {preset} | {t_torch:.3f} | {t_c:.3f} | {t_torch / t_c:.2f}x |", flush=True)
+        return 0
     import yaml
 
     backbone = {kv.split("=", 1)[0]: yaml.safe_load(kv.split("=", 1)[1]) for kv in args.backbone}
