@@ -92,6 +92,11 @@ def test_two_bit_module_takes_the_c_path_with_the_same_training_step():
 def test_buffer_errors_are_typed():
     with pytest.raises(TypeError, match="float32"):
         Q._attnquant.bit_forward(np.zeros(4), 0.5, np.zeros(4, dtype=np.float32))
+    f4 = np.zeros(4, dtype=np.float32)
+    with pytest.raises(ValueError, match="grad_a: 12 bytes, expected 16"):
+        Q._attnquant.bit_backward(f4, 0.5, f4, np.zeros(3, dtype=np.float32))
+    with pytest.raises(TypeError, match="grad_zp"):
+        Q._attnquant.two_backward(f4, 1, 4, f4[:1], f4[:1], f4, f4.copy(), np.zeros(1), np.zeros(2))
     with pytest.raises(ValueError, match="whole number"):
         Q._attnquant.two_forward(
             np.zeros(10, dtype=np.float32),

@@ -148,66 +148,72 @@ static int get_f64(PyObject *obj, Py_buffer *view, Py_ssize_t n, const char *nam
     return 0;
 }
 
-static int same_len(Py_buffer *x, Py_buffer *y, const char *name) {
-    if (x->len != y->len) {
-        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd", name, y->len, x->len);
-        return -1;
+static void release_all(Py_buffer *views, int n) {
+    for (int i = 0; i < n; ++i) PyBuffer_Release(&views[i]);
+}
+
+/* Acquire n float32 buffers (writable where flagged); on failure nothing stays acquired. */
+static int acquire_f32(PyObject *const *objs, const int *writable, const char *const *names, int n, Py_buffer *views) {
+    for (int i = 0; i < n; ++i) {
+        if (get_f32(objs[i], &views[i], writable[i], names[i]) < 0) {
+            release_all(views, i);
+            return -1;
+        }
+    }
+    return 0;
+}
+
+/* Every buffer holds as many bytes as the first one. */
+static int same_lengths(Py_buffer *views, int n, const char *const *names) {
+    for (int i = 1; i < n; ++i) {
+        if (views[i].len != views[0].len) {
+            PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd", names[i], views[i].len, views[0].len);
+            return -1;
+        }
     }
     return 0;
 }
 
 static PyObject *py_bit_forward(PyObject *self, PyObject *args) {
-    PyObject *a_o, *out_o;
+    static const char *const names[] = {"a", "out"};
+    static const int writable[] = {0, 1};
+    PyObject *objs[2];
+    Py_buffer v[2];
     float alpha;
-    Py_buffer a, out;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OfO", &a_o, &alpha, &out_o)) return NULL;
-    if (get_f32(a_o, &a, 0, "a") < 0) return NULL;
-    if (get_f32(out_o, &out, 1, "out") < 0) {
-        PyBuffer_Release(&a);
-        return NULL;
-    }
-    if (same_len(&a, &out, "out") == 0) {
-        Py_BEGIN_ALLOW_THREADS bit_forward(a.buf, a.len / 4, alpha, out.buf);
+    if (!PyArg_ParseTuple(args, "OfO", &objs[0], &alpha, &objs[1])) return NULL;
+    if (acquire_f32(objs, writable, names, 2, v) < 0) return NULL;
+    if (same_lengths(v, 2, names) == 0) {
+        Py_BEGIN_ALLOW_THREADS bit_forward(v[0].buf, v[0].len / 4, alpha, v[1].buf);
         Py_END_ALLOW_THREADS
     }
-    PyBuffer_Release(&a);
-    PyBuffer_Release(&out);
+    release_all(v, 2);
     if (PyErr_Occurred()) return NULL;
     Py_RETURN_NONE;
 }
 
 static PyObject *py_bit_backward(PyObject *self, PyObject *args) {
-    PyObject *a_o, *g_o, *ga_o;
+    static const char *const names[] = {"a", "grad", "grad_a"};
+    static const int writable[] = {0, 0, 1};
+    PyObject *objs[3];
+    Py_buffer v[3];
     float alpha;
-    Py_buffer a, g, ga;
     double acc = 0.0;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OfOO", &a_o, &alpha, &g_o, &ga_o)) return NULL;
-    if (get_f32(a_o, &a, 0, "a") < 0) return NULL;
-    if (get_f32(g_o, &g, 0, "grad") < 0) {
-        PyBuffer_Release(&a);
-        return NULL;
-    }
-    if (get_f32(ga_o, &ga, 1, "grad_a") < 0) {
-        PyBuffer_Release(&a);
-        PyBuffer_Release(&g);
-        return NULL;
-    }
-    if (same_len(&a, &g, "grad") == 0 && same_len(&a, &ga, "grad_a") == 0) {
-        Py_BEGIN_ALLOW_THREADS acc = bit_backward(a.buf, g.buf, a.len / 4, alpha, ga.buf);
+    if (!PyArg_ParseTuple(args, "OfOO", &objs[0], &alpha, &objs[1], &objs[2])) return NULL;
+    if (acquire_f32(objs, writable, names, 3, v) < 0) return NULL;
+    if (same_lengths(v, 3, names) == 0) {
+        Py_BEGIN_ALLOW_THREADS acc = bit_backward(v[0].buf, v[1].buf, v[0].len / 4, alpha, v[2].buf);
         Py_END_ALLOW_THREADS
     }
-    PyBuffer_Release(&a);
-    PyBuffer_Release(&g);
-    PyBuffer_Release(&ga);
+    release_all(v, 3);
     if (PyErr_Occurred()) return NULL;
     return PyFloat_FromDouble(acc);
 }
 
-/* a, alpha and zp checked; the number of (b, h) slices follows from the length of a. */
-static int two_args(Py_buffer *a, Py_buffer *alpha, Py_buffer *zp, Py_ssize_t heads, Py_ssize_t inner,
-                    Py_ssize_t *slices) {
+/* The number of (b, h) slices of a (heads x inner values each) with alpha and zp of one value per head. */
+static int two_slices(Py_buffer *a, Py_buffer *alpha, Py_buffer *zp, Py_ssize_t heads, Py_ssize_t inner,
+                      Py_ssize_t *slices) {
     if (heads < 1 || inner < 1 || (a->len / 4) % (heads * inner) != 0) {
         PyErr_Format(PyExc_ValueError, "a: %zd values is not a whole number of (heads=%zd) x (inner=%zd) blocks",
                      a->len / 4, heads, inner);
@@ -222,63 +228,51 @@ static int two_args(Py_buffer *a, Py_buffer *alpha, Py_buffer *zp, Py_ssize_t he
 }
 
 static PyObject *py_two_forward(PyObject *self, PyObject *args) {
-    PyObject *a_o, *al_o, *zp_o, *out_o;
+    static const char *const names[] = {"a", "out", "alpha", "zp"};
+    static const int writable[] = {0, 1, 0, 0};
+    PyObject *objs[4];
+    Py_buffer v[4];
     Py_ssize_t heads, inner, slices = 0;
-    Py_buffer a, al, zp, out;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OnnOOO", &a_o, &heads, &inner, &al_o, &zp_o, &out_o)) return NULL;
-    if (get_f32(a_o, &a, 0, "a") < 0) return NULL;
-    if (get_f32(al_o, &al, 0, "alpha") < 0) goto fail_a;
-    if (get_f32(zp_o, &zp, 0, "zp") < 0) goto fail_al;
-    if (get_f32(out_o, &out, 1, "out") < 0) goto fail_zp;
-    if (two_args(&a, &al, &zp, heads, inner, &slices) == 0 && same_len(&a, &out, "out") == 0) {
-        Py_BEGIN_ALLOW_THREADS two_forward(a.buf, slices, heads, inner, al.buf, zp.buf, out.buf);
+    if (!PyArg_ParseTuple(args, "OnnOOO", &objs[0], &heads, &inner, &objs[2], &objs[3], &objs[1])) return NULL;
+    if (acquire_f32(objs, writable, names, 4, v) < 0) return NULL;
+    if (same_lengths(v, 2, names) == 0 && two_slices(&v[0], &v[2], &v[3], heads, inner, &slices) == 0) {
+        Py_BEGIN_ALLOW_THREADS two_forward(v[0].buf, slices, heads, inner, v[2].buf, v[3].buf, v[1].buf);
         Py_END_ALLOW_THREADS
     }
-    PyBuffer_Release(&out);
-fail_zp:
-    PyBuffer_Release(&zp);
-fail_al:
-    PyBuffer_Release(&al);
-fail_a:
-    PyBuffer_Release(&a);
+    release_all(v, 4);
     if (PyErr_Occurred()) return NULL;
     Py_RETURN_NONE;
 }
 
 static PyObject *py_two_backward(PyObject *self, PyObject *args) {
-    PyObject *a_o, *al_o, *zp_o, *g_o, *ga_o, *gal_o, *gzp_o;
+    static const char *const names[] = {"a", "grad", "grad_a", "alpha", "zp"};
+    static const int writable[] = {0, 0, 1, 0, 0};
+    PyObject *objs[5], *gal_o, *gzp_o;
+    Py_buffer v[5], gal, gzp;
     Py_ssize_t heads, inner, slices = 0;
-    Py_buffer a, al, zp, g, ga, gal, gzp;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OnnOOOOOO", &a_o, &heads, &inner, &al_o, &zp_o, &g_o, &ga_o, &gal_o, &gzp_o))
+    if (!PyArg_ParseTuple(args, "OnnOOOOOO", &objs[0], &heads, &inner, &objs[3], &objs[4], &objs[1], &objs[2], &gal_o,
+                          &gzp_o))
         return NULL;
-    if (get_f32(a_o, &a, 0, "a") < 0) return NULL;
-    if (get_f32(al_o, &al, 0, "alpha") < 0) goto fail_a;
-    if (get_f32(zp_o, &zp, 0, "zp") < 0) goto fail_al;
-    if (get_f32(g_o, &g, 0, "grad") < 0) goto fail_zp;
-    if (get_f32(ga_o, &ga, 1, "grad_a") < 0) goto fail_g;
-    if (get_f64(gal_o, &gal, heads, "grad_alpha") < 0) goto fail_ga;
-    if (get_f64(gzp_o, &gzp, heads, "grad_zp") < 0) goto fail_gal;
-    if (two_args(&a, &al, &zp, heads, inner, &slices) == 0 && same_len(&a, &g, "grad") == 0 &&
-        same_len(&a, &ga, "grad_a") == 0) {
-        Py_BEGIN_ALLOW_THREADS two_backward(a.buf, g.buf, slices, heads, inner, al.buf, zp.buf, ga.buf, gal.buf,
-                                            gzp.buf);
+    if (acquire_f32(objs, writable, names, 5, v) < 0) return NULL;
+    if (get_f64(gal_o, &gal, heads, "grad_alpha") < 0) {
+        release_all(v, 5);
+        return NULL;
+    }
+    if (get_f64(gzp_o, &gzp, heads, "grad_zp") < 0) {
+        PyBuffer_Release(&gal);
+        release_all(v, 5);
+        return NULL;
+    }
+    if (same_lengths(v, 3, names) == 0 && two_slices(&v[0], &v[3], &v[4], heads, inner, &slices) == 0) {
+        Py_BEGIN_ALLOW_THREADS two_backward(v[0].buf, v[1].buf, slices, heads, inner, v[3].buf, v[4].buf, v[2].buf,
+                                            gal.buf, gzp.buf);
         Py_END_ALLOW_THREADS
     }
     PyBuffer_Release(&gzp);
-fail_gal:
     PyBuffer_Release(&gal);
-fail_ga:
-    PyBuffer_Release(&ga);
-fail_g:
-    PyBuffer_Release(&g);
-fail_zp:
-    PyBuffer_Release(&zp);
-fail_al:
-    PyBuffer_Release(&al);
-fail_a:
-    PyBuffer_Release(&a);
+    release_all(v, 5);
     if (PyErr_Occurred()) return NULL;
     Py_RETURN_NONE;
 }
