@@ -128,3 +128,31 @@ def test_fused_runtime_equals_the_unfused_one(name: str) -> None:
     flips, total = decision_flips(model, fused, run)  # the training model's decisions (hooks see every layer)
     assert total > 10_000 and flips / total <= 1e-5
     assert binary_mac_share(fused, lambda: run(fused)) == binary_mac_share(plain, lambda: run(plain))
+
+
+def test_token_patch_merging_and_cached_time_embedding_equal_the_modules() -> None:
+    from biloc_core.binary.layers import RealPatchMerging
+    from biloc_core.deploy.fused import _CachedTimeEmbedding, _TokenPatchMerging
+    from biloc_core.models.denoiser import TimeEmbedding
+
+    torch.manual_seed(0)
+    ref = RealPatchMerging(16, 32, (4, 8)).eval()
+    for prm in ref.parameters():
+        torch.nn.init.normal_(prm)
+    fused = fuse_runtime(copy.deepcopy(ref))
+    assert type(fused) is _TokenPatchMerging
+    x = torch.randn(3, 32, 16)
+    with torch.no_grad():
+        a, b = ref(x), fused(x)
+    assert a.shape == b.shape == (3, 8, 32) and float((a - b).norm() / a.norm()) <= 1e-6
+
+    te = TimeEmbedding(16, 8)
+    cached = fuse_runtime(copy.deepcopy(te))
+    assert type(cached) is _CachedTimeEmbedding
+    t1, t2 = torch.tensor([5, 5]), torch.tensor([7, 7])
+    with torch.no_grad():
+        first = cached(t1)
+        assert torch.equal(first, te(t1)) and cached(t1) is first  # computed once, then kept
+        assert torch.equal(cached(t2), te(t2)) and not torch.equal(cached(t2), first)
+    fuse_runtime(cached)  # a new fusion drops the kept values
+    assert cached.__dict__["_cache"] == {}

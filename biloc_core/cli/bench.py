@@ -24,6 +24,7 @@ examples:
   BILOC_KERNEL_PATH=scalar biloc bench kernels --preset bhvit-t   # force a dispatch path
   biloc bench model --presets biloc --repeats 10 --json            # latency p50 / p99 (fp32, fake-quant, deploy)
   biloc bench model --presets biloc --unfused                      # + the deploy runtime before its fusion
+  biloc bench model --presets biloc --per-op                       # + the fused runtime without its C blocks
 """
 
 
@@ -38,6 +39,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-time", type=float, default=0.02, help="seconds per timing round (default 0.02)")
     parser.add_argument(
         "--unfused", action="store_true", help="model: also time the deploy runtime without its runtime fusion"
+    )
+    parser.add_argument(
+        "--per-op",
+        action="store_true",
+        help="model: also time the fused runtime with the decoder trunk and BHViT stages op by op (no C blocks)",
     )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
@@ -89,9 +95,15 @@ def _model_table(res: dict) -> str:
     for name, s in res["speedups"].items():
         v = s["deploy_vs_fake_quant_paper_basis"]
         lines.append(f"{name}: deploy vs fake-quant (paper basis, p50) {v:.2f}x")
-        unf = s.get("deploy_vs_unfused_paper_basis")
-        if unf is not None:
-            lines.append(f"{name}: deploy vs deploy-unfused (paper basis, p50) {unf:.2f}x")
+        for variant in ("unfused", "per-op"):
+            other = s.get(f"deploy_vs_{variant.replace('-', '_')}_paper_basis")
+            if other is not None:
+                lines.append(f"{name}: deploy vs deploy-{variant} (paper basis, p50) {other:.2f}x")
+    for name, b in res.get("breakdown", {}).items():
+        parts = ", ".join(f"{k.removesuffix('_p50_ms')} {v:.2f}" for k, v in b.items() if k != "parts_cpu_ms")
+        lines.append(f"{name} deploy, paper basis parts (p50 ms): {parts}")
+        cpu = ", ".join(f"{k} {v:.2f}" for k, v in b.get("parts_cpu_ms", {}).items())
+        lines.append(f"{name} deploy, paper basis per window (mean CPU ms): {cpu}")
     t5 = res["paper_table5_ms"]
     lines.append(f"paper Table 5 (RTX 5090): real DiffLoc {t5['diffloc']} ms, 1-bit {t5['binary']} ms")
     return "\n".join(lines)
@@ -105,7 +117,13 @@ def run(args: argparse.Namespace) -> int:
 
         steps = 10 if args.steps is None else args.steps
         mres = run_model_benchmark(
-            args.presets, args.real_preset, steps, args.hypotheses, max(args.repeats, 2), unfused=args.unfused
+            args.presets,
+            args.real_preset,
+            steps,
+            args.hypotheses,
+            max(args.repeats, 2),
+            unfused=args.unfused,
+            per_op=args.per_op,
         )
         print(json.dumps(mres, indent=2) if args.json else _model_table(mres))
         return 0

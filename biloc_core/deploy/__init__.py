@@ -59,12 +59,14 @@ __all__ = [
 ]
 
 
-def to_deploy(model: Localizer, threads: int = 1, fuse: bool = True) -> Localizer:
+def to_deploy(model: Localizer, threads: int = 1, fuse: bool = True, trunk: bool = True) -> Localizer:
     """A deploy copy of ``model`` (eval mode): every binary layer replaced by its kernel-backed module, every
     BatchNorm folded, and (``fuse=True``, what :func:`load_deploy` gives) the runtime fusions of
-    :func:`~biloc_core.deploy.fused.fuse_runtime`; ``fuse=False`` keeps the unfused runtime (for comparisons)."""
+    :func:`~biloc_core.deploy.fused.fuse_runtime`; ``fuse=False`` keeps the unfused runtime (for comparisons);
+    ``trunk=False`` fuses all but the whole-block C calls (the decoder trunk and BHViT's stages then run op by op,
+    for comparisons)."""
     dm = fold_batchnorms(convert_binary_layers(copy.deepcopy(model).eval(), threads))
-    return fuse_runtime(dm) if fuse else dm  # type: ignore[return-value]
+    return fuse_runtime(dm, trunk=trunk) if fuse else dm  # type: ignore[return-value]
 
 
 def export_deploy(model: Localizer, info: ModelInfo, path: str | os.PathLike, threads: int = 1) -> int:
@@ -129,7 +131,9 @@ def binary_mac_share(deploy_model: nn.Module, run: Callable[[], Any]) -> tuple[i
 
     def hook(mod: nn.Module, inputs: tuple[Any, ...], out: torch.Tensor) -> None:
         x = inputs[0]
-        if isinstance(mod, KernelLinear):
+        if callable(getattr(mod, "binary_macs", None)):  # whole blocks in one C call (decoder trunk, BHViT stage)
+            macs = mod.binary_macs(x)
+        elif isinstance(mod, KernelLinear):
             macs = x.numel() // x.shape[-1] * mod.in_features * mod.out_features
         elif isinstance(mod, KernelConv2d):
             kh, kw = mod.kernel_size
@@ -156,7 +160,8 @@ def decision_flips(train_model: nn.Module, deploy_model: nn.Module, run: Callabl
 
     A decision is the sign bit of one input value of one binary linear / conv layer: the training model's
     binarizer output vs the kernel's packing rule ``x - beta < 0``. They differ only where float rounding upstream
-    moved a value across its threshold.
+    moved a value across its threshold. Blocks that run as one C call (``record_taps``) report the float inputs of
+    their binary linears / convs as taps, which stand in for those layers' inputs.
     """
     from biloc_core.binary.layers import BinaryConv2d, BinaryLinear
     from biloc_core.binary.quantizers import sign_pm1
@@ -171,21 +176,35 @@ def decision_flips(train_model: nn.Module, deploy_model: nn.Module, run: Callabl
                 train_signs.setdefault(name, []).append(sign_pm1(mod.binarize_input(inputs[0])).flatten())
 
             handles.append(m.register_forward_hook(th))
+
+    def deploy_sign(mod: nn.Module, x: torch.Tensor, name: str) -> None:
+        border = getattr(mod, "known_border", None)
+        if border is not None and mod.offset is None:  # put back the zero border the training conv saw
+            x = torch.nn.functional.pad(x, (border[1], border[1], border[0], border[0]))
+        if mod.offset is not None:
+            shape = [1] * x.dim()
+            shape[-1 if isinstance(mod, KernelLinear) else 1] = -1
+            x = x - mod.offset.view(shape)
+        deploy_signs.setdefault(name, []).append(sign_pm1(x).flatten())
+
+    names = {id(m): name for name, m in deploy_model.named_modules()}
+    trunks = [m for m in deploy_model.modules() if hasattr(m, "record_taps")]  # whole-block C calls: their taps
     for name, m in deploy_model.named_modules():
         if isinstance(m, (KernelLinear, KernelConv2d)):
 
             def dh(mod: nn.Module, inputs: tuple[Any, ...], _out: Any, name: str = name) -> None:
-                x = inputs[0]
-                border = getattr(mod, "known_border", None)
-                if border is not None and mod.offset is None:  # put back the zero border the training conv saw
-                    x = torch.nn.functional.pad(x, (border[1], border[1], border[0], border[0]))
-                if mod.offset is not None:
-                    shape = [1] * x.dim()
-                    shape[-1 if isinstance(mod, KernelLinear) else 1] = -1
-                    x = x - mod.offset.view(shape)
-                deploy_signs.setdefault(name, []).append(sign_pm1(x).flatten())
+                deploy_sign(mod, inputs[0], name)
 
             handles.append(m.register_forward_hook(dh))
+
+    def trunk_taps(mod: nn.Module, _inputs: tuple[Any, ...], _out: Any) -> None:
+        for lin, x in mod.taps:  # the binary linears' inputs of this call, layer by layer (the training call order)
+            deploy_sign(lin, x, names[id(lin)])
+        mod.taps.clear()
+
+    for t in trunks:
+        t.record_taps, t.taps = True, []
+        handles.append(t.register_forward_hook(trunk_taps))
     try:
         with torch.no_grad():
             run(train_model)
@@ -193,6 +212,8 @@ def decision_flips(train_model: nn.Module, deploy_model: nn.Module, run: Callabl
     finally:
         for h in handles:
             h.remove()
+        for t in trunks:
+            t.record_taps, t.taps = False, []
     if set(train_signs) != set(deploy_signs):
         raise ModelFileError(
             f"deploy runtime and training model ran different binary layers: "

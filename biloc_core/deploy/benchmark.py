@@ -61,6 +61,80 @@ def _bases(model: Localizer, steps: int, k: int) -> dict[str, Callable[[], Any]]
     return {"paper": paper, "node": node}
 
 
+def _breakdown(model: Localizer, steps: int, repeats: int) -> dict[str, float]:
+    """p50 ms of the paper basis' parts: three frame encodings, the decode (``steps`` DDIM steps, K = 1), one
+    denoiser call, and its binary trunk alone when the runtime has one C trunk (``kernel_trunk``)."""
+    images = torch.zeros(3, 5, 32, 512)
+    gen = torch.Generator().manual_seed(0)
+    feats = model.encode(images).reshape(1, 3, -1)
+    den = model.denoiser
+    x_t, t = torch.zeros(1, 3, 6), torch.tensor([500])
+    out = {
+        "encode_3_frames_p50_ms": _latency(lambda: model.encode(images), repeats)["p50_ms"],
+        "decode_p50_ms": _latency(lambda: model.decode_window(feats, steps=steps, k=1, generator=gen), repeats)[
+            "p50_ms"
+        ],
+        "denoiser_step_p50_ms": _latency(lambda: den(x_t, t, feats), repeats)["p50_ms"],
+    }
+    trunk = getattr(den, "kernel_trunk", None)
+    if trunk is not None:
+        h = torch.zeros(1, 3, den.input_proj.out_features)
+        out["denoiser_trunk_p50_ms"] = _latency(lambda: trunk(h), repeats)["p50_ms"]
+    return out
+
+
+def _part_cpu_ms(model: Localizer, steps: int, repeats: int) -> dict[str, float]:
+    """Mean process CPU ms per paper-basis window of each part: the backbone's direct children (stem, C stages,
+    merges, ...) over the three encodings, the denoiser's trunk and the rest of its calls, and the rest of the
+    decode (the DDIM loop's own ops), from forward hooks. CPU time moves less than wall time with other load."""
+    images = torch.zeros(3, 5, 32, 512)
+    gen = torch.Generator().manual_seed(0)
+    acc: dict[str, float] = {}
+    starts: dict[int, float] = {}
+    handles = []
+
+    def watch(name: str, mod: torch.nn.Module) -> None:
+        def pre(m: torch.nn.Module, _i: Any) -> None:
+            starts[id(m)] = time.process_time()
+
+        def post(m: torch.nn.Module, _i: Any, _o: Any) -> None:
+            acc[name] = acc.get(name, 0.0) + time.process_time() - starts.pop(id(m))
+
+        handles.extend([mod.register_forward_pre_hook(pre), mod.register_forward_hook(post)])
+
+    for name, child in model.backbone.named_children():
+        if isinstance(child, torch.nn.ModuleList):
+            for i, sub in enumerate(child):
+                if not name == "stages":
+                    watch(f"encoder.{name}.{i}", sub)
+        else:
+            watch(f"encoder.{name}", child)
+    watch("encoder", model.backbone)
+    watch("denoiser", model.denoiser)
+    trunk = getattr(model.denoiser, "kernel_trunk", None)
+    if trunk is not None:
+        watch("denoiser.kernel_trunk", trunk)
+    try:
+        feats = model.encode(images).reshape(1, 3, -1)
+        model.decode_window(feats, steps=steps, k=1, generator=gen)  # warm-up
+        acc.clear()
+        t0 = time.process_time()
+        for _ in range(repeats):
+            feats = model.encode(images).reshape(1, 3, -1)
+            model.decode_window(feats, steps=steps, k=1, generator=gen)
+        total = time.process_time() - t0
+    finally:
+        for h in handles:
+            h.remove()
+    out = {k: 1e3 * v / repeats for k, v in sorted(acc.items())}
+    out["encoder.other"] = out["encoder"] - sum(v for k, v in out.items() if k.startswith("encoder."))
+    if trunk is not None:
+        out["denoiser.other"] = out["denoiser"] - out["denoiser.kernel_trunk"]
+    out["decode.other (DDIM loop)"] = 1e3 * total / repeats - out["encoder"] - out["denoiser"]
+    out["window"] = 1e3 * total / repeats
+    return out
+
+
 def run_model_benchmark(
     presets: list[str],
     real_preset: str = "diffloc",
@@ -68,16 +142,21 @@ def run_model_benchmark(
     k: int = 8,
     repeats: int = 10,
     unfused: bool = False,
+    per_op: bool = False,
 ) -> dict[str, Any]:
     """p50 / p99 latency of ``real_preset`` in fp32 and of each student preset as fake-quant and deploy runtime.
 
     ``unfused=True`` adds the variant "deploy-unfused": the deploy runtime without
     :func:`~biloc_core.deploy.fused.fuse_runtime` (kernels for every binary layer, real parts as the training
-    modules), timed in the same run for a side-by-side view of what the runtime fusion gains.
+    modules), timed in the same run for a side-by-side view of what the runtime fusion gains. ``per_op=True`` adds
+    "deploy-per-op": the fused runtime with the decoder trunk and the BHViT stages run op by op instead of one C
+    call each (``to_deploy(trunk=False)``). ``breakdown`` holds, per student, the deploy runtime's paper basis split
+    into its three encodings and its decode (p50 of separate timings).
     """
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     rows: list[dict[str, Any]] = []
+    breakdown: dict[str, dict[str, Any]] = {}
     try:
         with torch.inference_mode():  # as the node runs inference: no autograd bookkeeping, for every variant
             torch.manual_seed(0)
@@ -92,12 +171,16 @@ def run_model_benchmark(
                 variants: list[tuple[str, Localizer]] = [("fake-quant", student), ("deploy", deploy)]
                 if unfused:
                     variants.append(("deploy-unfused", to_deploy(student, fuse=False)))
+                if per_op:
+                    variants.append(("deploy-per-op", to_deploy(student, trunk=False)))
                 for variant, m in variants:
                     for basis, fn in _bases(m, steps, k).items():
                         row = {"preset": name, "variant": variant, "basis": basis, **_latency(fn, repeats)}
                         if variant.startswith("deploy"):
                             row["binary_macs_in_kernels_share"] = in_c / max(in_c + in_torch, 1)
                         rows.append(row)
+                breakdown[name] = _breakdown(deploy, steps, repeats)
+                breakdown[name]["parts_cpu_ms"] = _part_cpu_ms(deploy, steps, repeats)  # type: ignore[assignment]
     finally:
         torch.set_num_threads(before)
 
@@ -111,9 +194,10 @@ def run_model_benchmark(
     for name in presets:
         fq, dep = find(name, "fake-quant", "paper"), find(name, "deploy", "paper")
         speedups[name] = {"deploy_vs_fake_quant_paper_basis": (fq / dep) if fq and dep else None}
-        unf = find(name, "deploy-unfused", "paper")
-        if unf is not None:
-            speedups[name]["deploy_vs_unfused_paper_basis"] = (unf / dep) if dep else None
+        for variant in ("unfused", "per-op"):
+            other = find(name, f"deploy-{variant}", "paper")
+            if other is not None:
+                speedups[name][f"deploy_vs_{variant.replace('-', '_')}_paper_basis"] = (other / dep) if dep else None
     return {
         "steps": steps,
         "hypotheses_node": k,
@@ -122,4 +206,5 @@ def run_model_benchmark(
         "paper_table5_ms": PAPER_TABLE5_MS,
         "rows": rows,
         "speedups": speedups,
+        "breakdown": breakdown,
     }

@@ -17,26 +17,49 @@ leaner ``forward``; what they do:
   attention quantizer hands its integer levels straight to the A V kernel.
 - BHViT's shift branches (four rolls + LayerScales per block) are one circular depthwise conv along azimuth
   (weights built from the LayerScale values when :func:`fuse_runtime` runs): equal up to the rounding of the sum.
+- the real patch merging's 2 x 2 / s2 conv is one GEMM of the patch matrix gathered from the token rows; the
+  denoiser's time embedding (a function of the integer timesteps only) is kept per timestep tuple.
 - BHViT's MSGDC block runs on channel-last tokens end to end: the shared sign binarizer is one ``where``, the
   circular azimuth padding one concatenation, the elevation zero padding the conv kernel's own (``known_border``),
   the convs read the channels-last buffer in place (the kernels' NHWC layout); the MLP's group means are a GEMV.
+- the binary encoder layers of the denoiser (every student's decoder trunk: 8 x 6 binary linears, binary attention
+  on the 3 frame tokens, folded BatchNorms, RPReLUs, residuals) run as ONE C call per denoiser step, and each BHViT
+  stage of MSMHA blocks (window split, global tokens, token LayerNorm, 2-bit attention, merge, projection, MLP,
+  shift conv) as ONE C call per stage (:class:`_KernelBlocks`, :class:`biloc_core.kernels.TransformerPlan`): the
+  same op sequence as the per-op runtime (bit-equal outside the softmax's exp, the LayerNorm's moments and the
+  sum orders of the shift conv and the MLP's group means). Their parameters are copied into flat blobs when
+  :func:`fuse_runtime` runs (call it again after changing weights in place); ``trunk=False`` keeps the per-op
+  runtime of those blocks for comparisons.
 Dropout is skipped (the deploy runtime is eval-only).
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from biloc_core import kernels as K
-from biloc_core.binary.attention import BinaryMLP, BinaryProjection, BinarySelfAttention
-from biloc_core.binary.layers import TokenNorm
-from biloc_core.binary.quantizers import BinaryActivation, RPReLU
-from biloc_core.deploy.layers import FoldedBatchNorm, KernelAV, KernelConv2d, KernelLinear, KernelQK
-from biloc_core.models.bhvit import MSGDC, MSGDCBlock, ShiftBranches
+from biloc_core.binary.attention import (
+    BinaryMLP,
+    BinaryProjection,
+    BinarySelfAttention,
+    BinaryTransformerEncoderLayer,
+)
+from biloc_core.binary.layers import LayerScale, RealPatchMerging, TokenNorm
+from biloc_core.binary.quantizers import (
+    BinaryActivation,
+    OneBitAttentionQuantizer,
+    RPReLU,
+    TwoBitAttentionQuantizer,
+)
+from biloc_core.deploy.layers import FoldedBatchNorm, KernelAV, KernelConv2d, KernelLinear, KernelQK, _u64
+from biloc_core.models.bhvit import MSGDC, MSMHA, MSGDCBlock, MSMHABlock, ShiftBranches
+from biloc_core.models.denoiser import TimeEmbedding
 
 __all__ = ["fuse_runtime"]
 
@@ -113,6 +136,37 @@ class _DepthwiseShifts(ShiftBranches):
         padded = torch.cat([g[:, :, w - r :], g, g[:, :, :r]], dim=2)  # (B, H, W + 2R, C): circular in azimuth
         y = F.conv2d(padded.permute(0, 3, 1, 2), self._weight, self._bias, groups=c)  # channels-last (B, C, H, W)
         return y.permute(0, 2, 3, 1).reshape(b, tokens, c)
+
+
+class _CachedTimeEmbedding(TimeEmbedding):
+    """The denoiser's time embedding with its results kept per timestep tuple: a function of the integer timesteps
+    only (sinusoid + a 2-layer MLP, ~0.13 ms per call on one core), and a DDIM decode visits the same few timesteps
+    for every window. Values are the module's own (computed once by its forward); the cache is dropped by
+    :func:`fuse_runtime` (call it again after changing the weights in place)."""
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        key = (t.dtype, tuple(t.tolist()))
+        cache = self.__dict__.setdefault("_cache", {})
+        out = cache.get(key)
+        if out is None:
+            out = TimeEmbedding.forward(self, t)
+            if len(cache) < 4096:
+                cache[key] = out
+        return out
+
+
+class _TokenPatchMerging(RealPatchMerging):
+    """The real patch merging on tokens: the 2 x 2 / stride 2 conv as ONE GEMM of the (B H W / 4, 4 C) patch matrix
+    (gathered straight from the token rows, no grid transposes) with the conv weight reordered once (``_wm``
+    (4 C, C_out), tap-major like the patch rows), then ``norm`` and the position embedding as in training. Same
+    function up to the rounding of the sum order."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, _, c = x.shape
+        h, w = self.in_hw
+        n = self.norm0(x).view(b, h // 2, 2, w // 2, 2, c).permute(0, 1, 3, 2, 4, 5).reshape(-1, 4 * c)
+        y = self.norm((n @ self._wm).view(b, (h // 2) * (w // 2), -1))
+        return y + self.pos if self.pos is not None else y
 
 
 def _act(
@@ -219,6 +273,278 @@ class _FusedMSGDCBlock(MSGDCBlock):
         return x + self.mlp(n) + self.shifts(n)
 
 
+def _vec(t: torch.Tensor) -> np.ndarray:
+    """A float32 NumPy copy of a parameter / buffer (the trunk's blobs own their values)."""
+    return t.detach().float().reshape(-1).contiguous().numpy().copy()
+
+
+def _block_linear(lin: KernelLinear, norm: TokenNorm, act: RPReLU) -> dict[str, Any]:
+    """One ``RPReLU(BN(linear(x)) + res)`` block in the form of :class:`biloc_core.kernels.TransformerPlan`."""
+    fb = norm.norm
+    return {
+        "w": K.PackedMatrix(panels=_u64(lin.panels).copy(), n=lin.out_features, k=lin.in_features),
+        "offset": None if lin.offset is None else _vec(lin.offset),
+        "scale": _vec(lin.scale),
+        "bias": None if lin.bias is None else _vec(lin.bias),
+        "bn_s": _vec(fb.scale),
+        "bn_t": _vec(fb.shift),
+        "gamma": _vec(act.gamma),
+        "slope": _vec(act.slope),
+        "zeta": _vec(act.zeta),
+    }
+
+
+def _layerscale(m: nn.Module) -> tuple[np.ndarray | None, np.ndarray | None]:
+    return (_vec(m.scale), _vec(m.shift)) if isinstance(m, LayerScale) else (None, None)
+
+
+def _parts(block: nn.Module) -> tuple[Any, Any, Any, Any, Any]:
+    """(attention core, output projection, MLP, norm1, norm2) of a decoder layer or a BHViT MSMHA block."""
+    if isinstance(block, MSMHABlock):
+        return block.mixer.attention, block.proj, block.mlp, block.norm1, block.norm2
+    return block.attn.attention, block.attn.output, block.mlp, block.norm1, block.norm2
+
+
+def _layer_spec(block: nn.Module) -> dict[str, Any]:
+    """The parameters of one fused binary block, copied for the C core (``bk_tlayer``; ``bk_msmha`` for MSMHA)."""
+    att, proj, mlp, norm1, norm2 = _parts(block)
+    quant = att.attn_quantizer
+    heads = att.num_heads
+    with torch.no_grad():
+        if isinstance(quant, OneBitAttentionQuantizer):  # levels round(P / alpha) in {0, 1}, output alpha * levels
+            alpha, zp, planes, mult = quant.scale().reshape(1).expand(heads), torch.zeros(heads), 1, 1
+        else:  # 2-bit: round(3 P / alpha_h + zp_h) in {0..3}, output alpha_h * levels
+            alpha, zp, planes, mult = quant.scale().reshape(heads), quant.zero_point, 3, 3
+        ls_a, ls_m = _layerscale(proj.layerscale), _layerscale(mlp.layerscale)
+        spec = {
+            "d": att.dim, "heads": heads, "ffn": mlp.dim * mlp.ratio, "planes": planes, "mult": mult,
+            "n1_s": _vec(norm1.norm.scale), "n1_t": _vec(norm1.norm.shift),
+            "n2_s": _vec(norm2.norm.scale), "n2_t": _vec(norm2.norm.shift),
+            "thr_q": _vec(att.bin_q.beta), "thr_k": _vec(att.bin_k.beta), "thr_v": _vec(att.bin_v.beta),
+            "level_alpha": _vec(alpha), "level_zp": _vec(zp),
+            "ctx_s": _vec(att.norm_c.norm.scale), "ctx_t": _vec(att.norm_c.norm.shift),
+            "ctx_gamma": _vec(att.act_c.gamma), "ctx_slope": _vec(att.act_c.slope), "ctx_zeta": _vec(att.act_c.zeta),
+            "ls_attn_s": ls_a[0], "ls_attn_m": ls_a[1], "ls_mlp_s": ls_m[0], "ls_mlp_m": ls_m[1],
+            "q": _block_linear(att.query, att.norm_q, att.act_q),
+            "k": _block_linear(att.key, att.norm_k, att.act_k),
+            "v": _block_linear(att.value, att.norm_v, att.act_v),
+            "o": _block_linear(proj.dense, proj.norm, proj.act),
+            "fc1": _block_linear(mlp.fc1, mlp.norm1, mlp.act1),
+            "fc2": _block_linear(mlp.fc2, mlp.norm2, mlp.act2),
+        }  # fmt: skip
+        if isinstance(block, MSMHABlock):
+            mixer, shifts = block.mixer, block.shifts
+            ln = mixer.token_norm
+            fused_shifts = isinstance(shifts, _DepthwiseShifts)
+            spec.update(
+                H=mixer.hw[0], W=mixer.hw[1], wh=mixer.window[0], ww=mixer.window[1],
+                a1=_vec(mixer.a1), parm=_vec(mixer.parm), ln_g=_vec(ln.weight), ln_b=_vec(ln.bias), ln_eps=ln.eps,
+                shift_taps=2 * shifts._rad + 1 if fused_shifts else 0,
+                shift_w=_vec(shifts._weight) if fused_shifts else None,
+                shift_b=_vec(shifts._bias) if fused_shifts else None,
+            )  # fmt: skip
+        return spec
+
+
+def _common_fusable(block: nn.Module) -> bool:
+    att, proj, mlp, norm1, norm2 = _parts(block)
+    return (
+        type(att) is _FusedSelfAttention
+        and type(proj) is _FusedProjection
+        and type(mlp) is _FusedMLP
+        and all(_is_folded_bn(n) for n in (norm1, norm2, proj.norm, mlp.norm1, mlp.norm2))
+        and type(att.attn_quantizer) in (OneBitAttentionQuantizer, TwoBitAttentionQuantizer)
+        and all(type(a.dropout) is nn.Dropout for a in (att, proj, mlp))  # eval-mode dropout: skipped
+        and all(type(m) in (LayerScale, nn.Identity) for m in (proj.layerscale, mlp.layerscale))
+        and all(
+            a.channel_dim in (-1, 2) for a in (att.act_q, att.act_k, att.act_v, att.act_c, proj.act, mlp.act1, mlp.act2)
+        )
+        and all(isinstance(lin, KernelLinear) for lin in (proj.dense, mlp.fc1, mlp.fc2))
+        and all(lin.threads == 1 for lin in (att.query, att.key, att.value, proj.dense, mlp.fc1, mlp.fc2))
+    )  # the C blocks run on one thread (the node's default): a multi-threaded runtime keeps the per-op kernels
+
+
+def _trunk_fusable(layer: nn.Module) -> bool:
+    """A binary encoder layer whose every part the C trunk computes exactly as the fused per-op runtime does."""
+    return type(layer) is BinaryTransformerEncoderLayer and _common_fusable(layer)
+
+
+def _msmha_fusable(block: nn.Module) -> bool:
+    """A BHViT MSMHA block the C core runs (``bk_msmha``): fused attention / projection / MLP, an affine token
+    LayerNorm, shift branches fused to the depthwise conv (or none)."""
+    if type(block) is not MSMHABlock or type(block.mixer) is not MSMHA or not _common_fusable(block):
+        return False
+    ln, shifts = block.mixer.token_norm, block.shifts
+    return (
+        type(ln) is nn.LayerNorm
+        and tuple(ln.normalized_shape) == (block.mixer.attention.dim,)
+        and ln.weight is not None
+        and ln.bias is not None
+        and (isinstance(shifts, _DepthwiseShifts) or (type(shifts) is ShiftBranches and not shifts.kernels))
+    )
+
+
+def _msgdc_spec(block: MSGDCBlock) -> dict[str, Any]:
+    """The parameters of one fused MSGDC block, copied for the C core (``bk_msgdc``)."""
+    mixer, mlp, shifts = block.mixer, block.mlp, block.shifts
+    fused_shifts = isinstance(shifts, _DepthwiseShifts)
+    ls = _layerscale(mlp.layerscale)
+    convs = []
+    with torch.no_grad():
+        for d, conv, act in zip(mixer.dilations, mixer.convs, mixer.acts, strict=True):
+            packed = K.PackedConv(
+                words=_u64(conv.words).copy(), cout=conv.out_channels, cin_g=conv.in_channels // conv.groups,
+                kh=3, kw=3, groups=conv.groups,
+            )  # fmt: skip
+            convs.append({
+                "dil": int(d), "w": packed, "scale": _vec(conv.scale),
+                "bias": None if conv.bias is None else _vec(conv.bias),
+                "gamma": _vec(act.gamma), "slope": _vec(act.slope), "zeta": _vec(act.zeta),
+            })  # fmt: skip
+        return {
+            "d": mixer.binarize.channels, "ffn": mlp.dim * mlp.ratio, "H": block.hw[0], "W": block.hw[1],
+            "groups": mixer.convs[0].groups, "n_dil": len(convs),
+            "n1_s": _vec(block.norm1.norm.scale), "n1_t": _vec(block.norm1.norm.shift),
+            "thr": _vec(mixer.binarize.beta),
+            "mn_s": _vec(mixer.norm.norm.scale), "mn_t": _vec(mixer.norm.norm.shift),
+            "n2_s": _vec(block.norm2.norm.scale), "n2_t": _vec(block.norm2.norm.shift),
+            "ls_mlp_s": ls[0], "ls_mlp_m": ls[1],
+            "shift_taps": 2 * shifts._rad + 1 if fused_shifts else 0,
+            "shift_w": _vec(shifts._weight) if fused_shifts else None,
+            "shift_b": _vec(shifts._bias) if fused_shifts else None,
+            "fc1": _block_linear(mlp.fc1, mlp.norm1, mlp.act1),
+            "fc2": _block_linear(mlp.fc2, mlp.norm2, mlp.act2),
+            "convs": convs,
+        }  # fmt: skip
+
+
+def _msgdc_stage_fusable(block: nn.Module) -> bool:
+    """A runtime-fused MSGDC block the C core runs (``bk_msgdc``): 3 x 3 dilated convs of one group count, folded
+    norms, the fused MLP, shift branches fused to the depthwise conv (or none)."""
+    if type(block) is not _FusedMSGDCBlock:
+        return False
+    mixer, mlp, shifts = block.mixer, block.mlp, block.shifts
+    return (
+        all(_is_folded_bn(n) for n in (block.norm1, block.norm2, mixer.norm, mlp.norm1, mlp.norm2))
+        and 1 <= len(mixer.convs) <= K.GC_MAX_DIL
+        and all(
+            c.kernel_size == (3, 3) and c.dilation == (d, d) and c.groups == mixer.convs[0].groups
+            for d, c in zip(mixer.dilations, mixer.convs, strict=True)
+        )
+        and type(mlp) is _FusedMLP
+        and type(mlp.dropout) is nn.Dropout
+        and type(mlp.layerscale) in (LayerScale, nn.Identity)
+        and all(a.channel_dim in (-1, 2) for a in (mlp.act1, mlp.act2))
+        and all(isinstance(lin, KernelLinear) for lin in (mlp.fc1, mlp.fc2))
+        and all(m.threads == 1 for m in (*mixer.convs, mlp.fc1, mlp.fc2))  # one thread, as for the other blocks
+        and (isinstance(shifts, _DepthwiseShifts) or (type(shifts) is ShiftBranches and not shifts.kernels))
+    )
+
+
+class _KernelBlocks(nn.Module):
+    """Binary blocks run as ONE C call: a denoiser's encoder layers (``kind="layers"``: (B, L, d) tokens of B
+    sequences) or a BHViT stage of MSMHA blocks (``kind="msmha"``: (B, H W, d) tokens of B images) -> float32.
+
+    Holds no parameters or buffers (the state dict stays the model's): the blocks' values are copied into a
+    :class:`~biloc_core.kernels.TransformerPlan` when it is built. The block modules stay where they are
+    (unregistered references here, for the binarisation taps); they are not called. ``record_taps = True`` makes
+    each call append ``(kernel linear module, its float input (rows, K))`` for every binary linear of every block to
+    ``taps`` (what :func:`~biloc_core.deploy.decision_flips` compares with the training model's decisions).
+    """
+
+    binary = True
+    kernel = True
+
+    def __init__(self, blocks: list[nn.Module], kind: str = "layers"):
+        super().__init__()
+        self.__dict__["_blocks"] = list(blocks)  # plain references: not submodules
+        self.kind = kind
+        self.plan: K.TransformerPlan | K.MSGDCPlan = (
+            K.MSGDCPlan([_msgdc_spec(m) for m in blocks])
+            if kind == "msgdc"
+            else K.TransformerPlan([_layer_spec(m) for m in blocks], kind=kind)
+        )
+        self.record_taps = False
+        self.taps: list[tuple[nn.Module, torch.Tensor]] = []
+
+    def binary_macs(self, x: torch.Tensor) -> int:
+        """Binary MACs of one call on x: linears, Q K^T, and A V over its planes."""
+        return self.plan.binary_macs(int(x.shape[0]), int(x.shape[1]))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        b, n, _ = h.shape
+        x = h.detach().to(torch.float32, copy=True).contiguous()
+        sizes = self.plan.tap_sizes(b, n) if self.record_taps else []
+        taps = np.empty(sum(map(sum, sizes)), np.float32) if self.record_taps else None
+        self.plan.run(x.numpy(), taps)
+        if taps is not None and self.kind == "msgdc":
+            self._msgdc_taps(torch.from_numpy(taps), sizes, b)
+        elif taps is not None:
+            t, at = torch.from_numpy(taps), 0
+            for block, parts in zip(self.__dict__["_blocks"], sizes, strict=True):
+                att, proj, mlp, _, _ = _parts(block)
+                chunks = []
+                for size, width in zip(parts, (att.dim, att.dim, att.dim, mlp.fc1.out_features), strict=True):
+                    chunks.append(t[at : at + size].view(-1, width))
+                    at += size
+                seq, m, n2, hid = chunks
+                self.taps += [(att.query, seq), (att.key, seq), (att.value, seq), (proj.dense, m)]
+                self.taps += [(mlp.fc1, n2), (mlp.fc2, hid)]
+        return x
+
+    def _msgdc_taps(self, t: torch.Tensor, sizes: list[tuple[int, int, int]], b: int) -> None:
+        """Each conv's input as the per-op runtime builds it (the +-1 signs of norm1(x) - thr, padded circularly in
+        W by the dilation, NCHW; the conv's known border adds the zero rows), and the MLP's two inputs."""
+        at = 0
+        for block, (n_size, n2_size, h_size) in zip(self.__dict__["_blocks"], sizes, strict=True):
+            h, w = block.hw
+            mixer, mlp = block.mixer, block.mlp
+            n = t[at : at + n_size].view(b, h, w, -1)
+            n2 = t[at + n_size : at + n_size + n2_size].view(-1, n.shape[-1])
+            hid = t[at + n_size + n2_size : at + n_size + n2_size + h_size].view(n2.shape[0], -1)
+            at += n_size + n2_size + h_size
+            one = torch.ones((), dtype=n.dtype)
+            signs = torch.where(n >= mixer.binarize.beta, one, -one)
+            for d, conv in zip(mixer.dilations, mixer.convs, strict=True):
+                padded = torch.cat([signs[:, :, w - d :], signs, signs[:, :, :d]], dim=2).permute(0, 3, 1, 2)
+                self.taps.append((conv, padded))
+            self.taps += [(mlp.fc1, n2), (mlp.fc2, hid)]
+
+
+class _TrunkLayers(nn.ModuleList):
+    """A list of blocks whose iteration yields the one C call instead of the blocks (the owner's
+    ``for layer in self.layers: h = layer(h)`` then makes one call); indexing, ``len`` and the state dict are the
+    list's own."""
+
+    def __iter__(self):  # type: ignore[no-untyped-def]
+        return iter((self.__dict__["_trunk"],))
+
+
+def _swap_in(blocks: nn.ModuleList, owner: nn.Module, name: str, kind: str) -> None:
+    mod = _KernelBlocks(list(blocks._modules.values()), kind)
+    blocks.__class__ = _TrunkLayers
+    blocks.__dict__["_trunk"] = mod
+    setattr(owner, name, mod)  # a submodule (cost and tap hooks see it); no parameters, no buffers
+
+
+def _fuse_trunks(model: nn.Module) -> None:
+    """The denoisers' binary encoder layers and BHViT's MSMHA stages as one C call each."""
+    for m in list(model.modules()):
+        layers = getattr(m, "layers", None)
+        if isinstance(layers, nn.ModuleList) and len(layers) > 0:
+            blocks = list(layers._modules.values())
+            if all(_trunk_fusable(la) for la in blocks) and len({la.attn.attention.dim for la in blocks}) == 1:
+                _swap_in(layers, m, "kernel_trunk", "layers")
+        stages = getattr(m, "stages", None)
+        if isinstance(stages, nn.ModuleList):
+            for s, stage in enumerate(stages):
+                blocks = list(stage._modules.values()) if isinstance(stage, nn.ModuleList) else []
+                if blocks and all(_msmha_fusable(b) for b in blocks):
+                    _swap_in(stage, m, f"kernel_stage{s}", "msmha")
+                elif blocks and all(_msgdc_stage_fusable(b) for b in blocks):
+                    _swap_in(stage, m, f"kernel_stage{s}", "msgdc")
+
+
 def _is_folded_bn(norm: nn.Module) -> bool:
     return isinstance(norm, TokenNorm) and norm.kind == "bn" and isinstance(norm.norm, FoldedBatchNorm)
 
@@ -242,12 +568,28 @@ def _msgdc_fusable(block: MSGDCBlock) -> bool:
     )
 
 
+def _merging_fusable(m: RealPatchMerging) -> bool:
+    c = m.conv
+    return (
+        type(c) is nn.Conv2d
+        and c.kernel_size == (2, 2)
+        and c.stride == (2, 2)
+        and c.padding == (0, 0)
+        and c.dilation == (1, 1)
+        and c.groups == 1
+        and c.bias is None
+    )
+
+
 def _acts_ok(*acts: nn.Module) -> bool:
     return all(type(a) in (RPReLU, _FastRPReLU) for a in acts)
 
 
-def fuse_runtime(model: nn.Module) -> nn.Module:
-    """Applies the runtime fusions of the module docstring to ``model`` in place and returns it. Idempotent."""
+def fuse_runtime(model: nn.Module, trunk: bool = True) -> nn.Module:
+    """Applies the runtime fusions of the module docstring to ``model`` in place and returns it. Idempotent.
+
+    ``trunk``: run each denoiser's binary encoder layers and each MSMHA stage as one C call
+    (:class:`_KernelBlocks`); False keeps the per-op runtime of those blocks (for comparisons)."""
     for m in list(model.modules()):
         if (
             type(m) is BinarySelfAttention
@@ -277,6 +619,13 @@ def fuse_runtime(model: nn.Module) -> nn.Module:
         if type(m) is ShiftBranches and m.kernels and max((k - 1) // 2 for k in m.kernels) <= m.hw[1]:
             m.__class__ = _DepthwiseShifts
             m.build()
+        elif type(m) in (TimeEmbedding, _CachedTimeEmbedding):
+            m.__class__ = _CachedTimeEmbedding
+            m.__dict__["_cache"] = {}
+        elif type(m) in (RealPatchMerging, _TokenPatchMerging) and _merging_fusable(m):
+            m.__class__ = _TokenPatchMerging
+            with torch.no_grad():  # (C_out, C, 2, 2) -> rows (i, j, c): the patch matrix's column order
+                m._wm = m.conv.weight.detach().float().permute(2, 3, 1, 0).reshape(-1, m.conv.out_channels).clone()
         elif type(m) is TokenNorm and _is_folded_bn(m):
             m.__class__ = _ChannelLastAffine
             m._arrays = (m.norm.scale.numpy(), m.norm.shift.numpy())  # NumPy views (shared memory) for the C pass
@@ -285,4 +634,6 @@ def fuse_runtime(model: nn.Module) -> nn.Module:
             m._views = (m.gamma.view(1, -1, 1, 1), m.zeta.view(1, -1, 1, 1))
             # float32 NumPy views of the parameters (shared memory: a later in-place load is seen) for the C pass
             m._arrays = tuple(p.detach().numpy() for p in (m.gamma, m.slope, m.zeta))
+    if trunk:
+        _fuse_trunks(model)
     return model

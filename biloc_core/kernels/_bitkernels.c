@@ -520,6 +520,152 @@ static PyObject *py_stream_variant(PyObject *self, PyObject *args) {
     return PyLong_FromUnsignedLongLong(r);
 }
 
+/* transformer(x, B, L, table, f, w, taps, path): bk_transformer_f32 on x (B L, d) float32 in place, the layers given
+ * by the flat description of bk_tlayers_from_table (table int64, f float32, w uint64 blobs); taps None or a float32
+ * buffer of bk_tlayer_tap_floats values */
+static PyObject *py_transformer_fields(PyObject *self, PyObject *noargs) {
+    (void)self, (void)noargs;
+    return Py_BuildValue("(iiiiiii)", (int)BK_TL_FIELDS, (int)BK_TL_LIN, (int)BK_LIN_FIELDS, (int)BK_MS_FIELDS,
+                         (int)BK_GC_FIELDS, (int)BK_GC_FC1, (int)BK_CV_FIELDS);
+}
+
+static PyObject *py_transformer(PyObject *self, PyObject *args) {
+    PyObject *ox, *otab, *of, *ow, *otaps;
+    Py_ssize_t B, L;
+    int path, rc;
+    size_t n_layers = 0, max_layers;
+    bk_tlayer *layers = NULL;
+    bkbuf x, tab, f, w, taps;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OnnOOOOi", &ox, &B, &L, &otab, &of, &ow, &otaps, &path)) return NULL;
+    if (B < 0 || L < 1) return bk_raise(BK_ERR_ARG);
+    memset(&x, 0, sizeof(x)), memset(&tab, 0, sizeof(tab)), memset(&f, 0, sizeof(f)), memset(&w, 0, sizeof(w));
+    memset(&taps, 0, sizeof(taps));
+    if (bkbuf_get(otab, &tab, 0, 0, 16, "table") || bkbuf_get(of, &f, 0, 0, 0, "f") || bkbuf_get(ow, &w, 0, 0, 0, "w"))
+        goto fail;
+    max_layers = (size_t)tab.view.len / 8 / BK_TL_FIELDS;
+    layers = (bk_tlayer *)malloc((max_layers + 1) * sizeof(bk_tlayer));
+    if (!layers) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    rc = bk_tlayers_from_table((const int64_t *)tab.view.buf, (size_t)tab.view.len / 8, (const float *)f.view.buf,
+                               (size_t)f.view.len / 4, (const uint64_t *)w.view.buf, (size_t)w.view.len / 8, layers,
+                               max_layers, &n_layers);
+    if (rc) {
+        bk_raise(rc);
+        goto fail;
+    }
+    if (bkbuf_get(ox, &x, 1, 0, 4 * (size_t)(B * L) * (n_layers ? layers[0].d : 0), "x") ||
+        bkbuf_get(otaps, &taps, 1, 1, 4 * bk_tlayer_tap_floats(layers, n_layers, (size_t)(B * L)), "taps"))
+        goto fail;
+    Py_BEGIN_ALLOW_THREADS rc = bk_transformer_f32(layers, n_layers, (float *)x.view.buf, (size_t)B, (size_t)L,
+                                                   (float *)bkbuf_ptr(&taps), path);
+    Py_END_ALLOW_THREADS if (rc) {
+        bk_raise(rc);
+        goto fail;
+    }
+    free(layers);
+    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
+    Py_RETURN_NONE;
+fail:
+    free(layers);
+    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
+    return NULL;
+}
+
+/* msmha(x, B, table, f, w, taps, path): bk_msmha_f32 on x (B H W, d) float32 in place (bk_msmha_from_table) */
+static PyObject *py_msmha(PyObject *self, PyObject *args) {
+    PyObject *ox, *otab, *of, *ow, *otaps;
+    Py_ssize_t B;
+    int path, rc;
+    size_t n_blocks = 0, max_blocks;
+    bk_msmha *blocks = NULL;
+    bkbuf x, tab, f, w, taps;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OnOOOOi", &ox, &B, &otab, &of, &ow, &otaps, &path)) return NULL;
+    if (B < 0) return bk_raise(BK_ERR_ARG);
+    memset(&x, 0, sizeof(x)), memset(&tab, 0, sizeof(tab)), memset(&f, 0, sizeof(f)), memset(&w, 0, sizeof(w));
+    memset(&taps, 0, sizeof(taps));
+    if (bkbuf_get(otab, &tab, 0, 0, 16, "table") || bkbuf_get(of, &f, 0, 0, 0, "f") || bkbuf_get(ow, &w, 0, 0, 0, "w"))
+        goto fail;
+    max_blocks = (size_t)tab.view.len / 8 / BK_MS_FIELDS;
+    blocks = (bk_msmha *)malloc((max_blocks + 1) * sizeof(bk_msmha));
+    if (!blocks) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    rc = bk_msmha_from_table((const int64_t *)tab.view.buf, (size_t)tab.view.len / 8, (const float *)f.view.buf,
+                             (size_t)f.view.len / 4, (const uint64_t *)w.view.buf, (size_t)w.view.len / 8, blocks,
+                             max_blocks, &n_blocks);
+    if (rc) {
+        bk_raise(rc);
+        goto fail;
+    }
+    if (bkbuf_get(ox, &x, 1, 0, n_blocks ? 4 * (size_t)B * blocks[0].H * blocks[0].W * blocks[0].t.d : 0, "x") ||
+        bkbuf_get(otaps, &taps, 1, 1, 4 * bk_msmha_tap_floats(blocks, n_blocks, (size_t)B), "taps"))
+        goto fail;
+    Py_BEGIN_ALLOW_THREADS rc =
+        bk_msmha_f32(blocks, n_blocks, (float *)x.view.buf, (size_t)B, (float *)bkbuf_ptr(&taps), path);
+    Py_END_ALLOW_THREADS if (rc) {
+        bk_raise(rc);
+        goto fail;
+    }
+    free(blocks);
+    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
+    Py_RETURN_NONE;
+fail:
+    free(blocks);
+    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
+    return NULL;
+}
+
+/* msgdc(x, B, table, f, w, taps, path): bk_msgdc_f32 on x (B H W, d) float32 in place (bk_msgdc_from_table) */
+static PyObject *py_msgdc(PyObject *self, PyObject *args) {
+    PyObject *ox, *otab, *of, *ow, *otaps;
+    Py_ssize_t B;
+    int path, rc;
+    size_t n_blocks = 0, max_blocks;
+    bk_msgdc *blocks = NULL;
+    bkbuf x, tab, f, w, taps;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OnOOOOi", &ox, &B, &otab, &of, &ow, &otaps, &path)) return NULL;
+    if (B < 0) return bk_raise(BK_ERR_ARG);
+    memset(&x, 0, sizeof(x)), memset(&tab, 0, sizeof(tab)), memset(&f, 0, sizeof(f)), memset(&w, 0, sizeof(w));
+    memset(&taps, 0, sizeof(taps));
+    if (bkbuf_get(otab, &tab, 0, 0, 16, "table") || bkbuf_get(of, &f, 0, 0, 0, "f") || bkbuf_get(ow, &w, 0, 0, 0, "w"))
+        goto fail;
+    max_blocks = (size_t)tab.view.len / 8 / BK_GC_FIELDS;
+    blocks = (bk_msgdc *)malloc((max_blocks + 1) * sizeof(bk_msgdc));
+    if (!blocks) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    rc = bk_msgdc_from_table((const int64_t *)tab.view.buf, (size_t)tab.view.len / 8, (const float *)f.view.buf,
+                             (size_t)f.view.len / 4, (const uint64_t *)w.view.buf, (size_t)w.view.len / 8, blocks,
+                             max_blocks, &n_blocks);
+    if (rc) {
+        bk_raise(rc);
+        goto fail;
+    }
+    if (bkbuf_get(ox, &x, 1, 0, n_blocks ? 4 * (size_t)B * blocks[0].H * blocks[0].W * blocks[0].d : 0, "x") ||
+        bkbuf_get(otaps, &taps, 1, 1, 4 * bk_msgdc_tap_floats(blocks, n_blocks, (size_t)B), "taps"))
+        goto fail;
+    Py_BEGIN_ALLOW_THREADS rc =
+        bk_msgdc_f32(blocks, n_blocks, (float *)x.view.buf, (size_t)B, (float *)bkbuf_ptr(&taps), path);
+    Py_END_ALLOW_THREADS if (rc) {
+        bk_raise(rc);
+        goto fail;
+    }
+    free(blocks);
+    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
+    Py_RETURN_NONE;
+fail:
+    free(blocks);
+    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
+    return NULL;
+}
+
 static PyMethodDef bk_methods[] = {
     {"stream_variant", py_stream_variant, METH_VARARGS, "a named XOR + popcount + ADD stream variant"},
     {"path_info", py_path_info, METH_VARARGS, "path_info(path) -> (name, compiled, supported)"},
@@ -538,6 +684,10 @@ static PyMethodDef bk_methods[] = {
     {"attn_v", py_attn_v, METH_VARARGS, "batched quantised attention times binary values"},
     {"stream", py_stream, METH_VARARGS, "XOR + popcount + ADD stream (peak measurement)"},
     {"rprelu", py_rprelu, METH_VARARGS, "residual add + RPReLU (+ accumulate) in one pass"},
+    {"transformer", py_transformer, METH_VARARGS, "whole binary transformer encoder layers in one call"},
+    {"transformer_fields", py_transformer_fields, METH_NOARGS, "the flat description layouts"},
+    {"msmha", py_msmha, METH_VARARGS, "whole BHViT MSMHA blocks in one call"},
+    {"msgdc", py_msgdc, METH_VARARGS, "whole BHViT MSGDC blocks in one call"},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef bk_module = {PyModuleDef_HEAD_INIT, "_bitkernels",

@@ -10,18 +10,18 @@ QEMU ?= qemu-aarch64
 QEMU_LD_PREFIX ?= /usr/aarch64-linux-gnu
 OUT ?= $(CURDIR)/../../../build/kernels
 BK_FLAGS := -std=c99 -ffp-contract=off -Wall -Wextra -pedantic
-SRC := bk_core.c bk_scalar.c bk_x86.c bk_neon.c
+SRC := bk_core.c bk_scalar.c bk_x86.c bk_neon.c bk_trunk.c
 HDR := bitkernels.h bk_internal.h
 
 .PHONY: test test-aarch64 clean
 
 $(OUT)/test_kernels: $(SRC) $(HDR) test_kernels.c
 	mkdir -p $(OUT)
-	$(CC) $(CFLAGS) $(BK_FLAGS) -o $@ $(SRC) test_kernels.c -lpthread
+	$(CC) $(CFLAGS) $(BK_FLAGS) -o $@ $(SRC) test_kernels.c -lpthread -lm
 
 $(OUT)/test_kernels_aarch64: $(SRC) $(HDR) test_kernels.c
 	mkdir -p $(OUT)
-	$(CROSS_CC) $(CFLAGS) $(BK_FLAGS) -o $@ $(SRC) test_kernels.c -lpthread
+	$(CROSS_CC) $(CFLAGS) $(BK_FLAGS) -o $@ $(SRC) test_kernels.c -lpthread -lm
 
 test: $(OUT)/test_kernels
 	$(OUT)/test_kernels

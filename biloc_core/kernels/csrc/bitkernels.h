@@ -133,6 +133,136 @@ typedef struct {
 size_t bk_conv_out_dim(size_t in, size_t k, size_t stride, size_t pad, size_t dil);
 int bk_conv2d(const bk_conv_desc *d, int path, int threads);
 
+/* ---- whole binary transformer layers (one C call for the students' decoder trunk) ---- */
+/* One binary linear layer with its real-valued tail, as the deploy runtime runs it on token rows x (M, K):
+ *     y   = fl(fl(acc * scale_j) + bias_j),  acc = sum_k sign(x_k - offset_k) sign(W_jk)   (the packed XOR GEMM)
+ *     out = RPReLU(fl(fl(y * bn_s_j) + bn_t_j) + res),  RPReLU(t) = (u >= 0 ? u : slope_j u) + zeta_j, u = t - gamma_j
+ * every step one IEEE float32 operation in that order (no FMA); res is the block's real shortcut. */
+typedef struct {
+    const uint64_t *w;                 /* sign bits of W (N, K) in panels: bk_panel_words(N, bk_words(K)) words */
+    size_t N, K;
+    const float *offset;               /* K: input threshold beta; NULL: the input is already +-1 (bit = x < 0) */
+    const float *scale, *bias;         /* N: rho = mean |W_j| (required) and the real bias (NULL: none) */
+    const float *bn_s, *bn_t;          /* N: the folded BatchNorm after the linear (required) */
+    const float *gamma, *slope, *zeta; /* N: RPReLU (required) */
+} bk_block_linear;
+
+/* One fully binary pre-norm transformer encoder layer (biloc_core.binary.attention.BinaryTransformerEncoderLayer with
+ * BatchNorm token norms folded to x * s + t, no K/V reduction, a quantised attention matrix), width d, h heads of
+ * dh = d / h channels, MLP width F = r d, on B sequences of L tokens (rows t = b L + i of x, T = B L rows):
+ *     n  = x * n1_s + n1_t
+ *     q  = RPReLU_q(BN_q(Lin_q n) + n),  k, v likewise                                     (bk_block_linear)
+ *     S  = sign(q - thr_q) sign(k - thr_k)^T per sequence and head (XOR GEMM, integers in [-dh, dh])
+ *     P  = softmax_j(S / sqrt(dh)),  lev = clamp(round_half_even((mult P) / alpha_h + zp_h), 0, planes)
+ *     C  = alpha_h (lev sign(v - thr_v))              (AND-popcount GEMM summed over `planes` {0,1} planes)
+ *     c  = RPReLU_c((((C * ctx_s + ctx_t) + q) + k) + v)
+ *     x += LS_attn(RPReLU_o(BN_o(Lin_o c) + c))                                  (LS(y) = y * s + m, or identity)
+ *     n  = x * n2_s + n2_t
+ *     h  = RPReLU_1(BN_1(Lin_fc1 n) + repeat_r(n))    (repeat_r: n's d channels concatenated r times, width F)
+ *     p  = (sum_{u < r} h[:, c r + u]) / r            (the means of r consecutive channels, summed in order)
+ *     x += LS_mlp(RPReLU_2(BN_2(Lin_fc2 h) + p))
+ * 1-bit attention (BinaryViT): mult = 1, zp = 0, planes = 1, alpha = |alpha| clamped; 2-bit (BHViT): mult = 3. */
+typedef struct {
+    size_t d, heads, ffn;
+    const float *n1_s, *n1_t, *n2_s, *n2_t;                 /* d: the two pre-norms */
+    bk_block_linear q, k, v, o, fc1, fc2;                   /* q, k, v, o: d -> d; fc1: d -> F; fc2: F -> d */
+    const float *thr_q, *thr_k, *thr_v;                     /* d: sign thresholds of Q, K, V */
+    int planes;                                             /* attention levels 0 .. planes */
+    float level_mult;                                       /* 1 (1-bit) or 3 (2-bit) */
+    const float *level_alpha, *level_zp;                    /* heads: quantizer step and zero point */
+    const float *ctx_s, *ctx_t, *ctx_gamma, *ctx_slope, *ctx_zeta; /* d: context norm + RPReLU */
+    const float *ls_attn_s, *ls_attn_m, *ls_mlp_s, *ls_mlp_m;      /* d: LayerScales (NULL: none) */
+} bk_tlayer;
+
+/* Runs n_layers (<= 256) layers in order on x (B L rows of d floats, contiguous), in place. taps (optional): per layer
+ * the float inputs of its binary linears, n (T d), c (T d), n of the MLP (T d), h (T F), layer after layer
+ * (bk_tlayer_tap_floats values in all), for checking the binarisation decisions. One thread. */
+int bk_transformer_f32(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L, float *taps, int path);
+size_t bk_tlayer_tap_floats(const bk_tlayer *layers, size_t n_layers, size_t T);
+
+/* The layers from a flat description (what a binding hands over): table = {n_layers, BK_TL_FIELDS, then per layer
+ * BK_TL_FIELDS int64 values indexed by the BK_TL_* enum below}; float fields are offsets (in floats) into f (nf
+ * floats), -1 for NULL where allowed (bias, offset, LayerScales); weight fields offsets (in words) into w (nw words).
+ * Every range is checked. Fills out[0 .. *n_layers - 1]; BK_ERR_ARG on any inconsistency. */
+enum {
+    BK_TL_D, BK_TL_HEADS, BK_TL_FFN, BK_TL_PLANES, BK_TL_MULT,
+    BK_TL_N1S, BK_TL_N1T, BK_TL_N2S, BK_TL_N2T, BK_TL_THRQ, BK_TL_THRK, BK_TL_THRV, BK_TL_ALPHA, BK_TL_ZP,
+    BK_TL_CS, BK_TL_CT, BK_TL_CG, BK_TL_CSL, BK_TL_CZ, BK_TL_LSAS, BK_TL_LSAM, BK_TL_LSMS, BK_TL_LSMM,
+    BK_TL_LIN /* 6 linears (q, k, v, o, fc1, fc2) x BK_LIN_FIELDS from here */
+};
+enum { BK_LIN_W, BK_LIN_OFFSET, BK_LIN_SCALE, BK_LIN_BIAS, BK_LIN_BNS, BK_LIN_BNT, BK_LIN_GAMMA, BK_LIN_SLOPE,
+       BK_LIN_ZETA, BK_LIN_FIELDS };
+#define BK_TL_FIELDS (BK_TL_LIN + 6 * BK_LIN_FIELDS)
+int bk_tlayers_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const uint64_t *w,
+                          size_t nw, bk_tlayer *out, size_t max_layers, size_t *n_layers);
+
+/* BHViT's stage-3/4 block (biloc_core.models.bhvit.MSMHABlock, the fused deploy runtime's ops) on B images of an
+ * H x W token grid (rows b H W + i W + j of x, width d), windows wh x ww tiling it (nW windows, row-major):
+ *     n   = x * n1_s + n1_t
+ *     g   = a1 * MaxPool_w(n) + (1 - a1) * AvgPool_w(n)                       (nW global tokens per image)
+ *     seq = LayerNorm(window tokens of n (row-major), then the nW global tokens)  (B nW sequences of wh ww + nW)
+ *     c   = the attention of bk_tlayer on seq (q, k, v blocks, levels, A V, context RPReLU)
+ *     m   = parm * c_local + (1 - parm) * up(mean over windows of c_global)     (nearest upsampling, torch's rule)
+ *     x  += LS_attn(RPReLU_o(BN_o(Lin_o m) + m))
+ *     n2  = x * n2_s + n2_t;  x = (x + MLP(n2)) + (shift_b + sum_t shift_w[c, t] n2[i, (j + t - R) mod W])
+ * (MLP as in bk_tlayer; the shift branches are one circular depthwise 1 x (2R + 1) conv, shift_taps = 2R + 1, or
+ * none when shift_taps = 0). The LayerNorm's moments are accumulated in double (torch: float, another order). */
+typedef struct {
+    bk_tlayer t;                   /* n1/n2 = norm1/norm2, attention, o = the output projection, MLP */
+    size_t H, W, wh, ww;
+    const float *a1, *ln_g, *ln_b, *parm; /* d */
+    float ln_eps;
+    size_t shift_taps;
+    const float *shift_w, *shift_b; /* (d, shift_taps), (d) */
+} bk_msmha;
+
+/* n_blocks (<= 256) blocks (same d, H, W) in order on x in place; taps: per block the float inputs of its binary
+ * linears: seq (B nW L d), m (T d), n2 (T d), h (T F) (bk_msmha_tap_floats values in all), or NULL. One thread. */
+int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path);
+size_t bk_msmha_tap_floats(const bk_msmha *blocks, size_t n_blocks, size_t B);
+/* Flat description: per block BK_TL_FIELDS values (as bk_tlayers_from_table), then the BK_MS_* fields (float
+ * offsets as there; LNEPS is the offset of one float). table = {n_blocks, BK_MS_FIELDS, rows...}. */
+enum { BK_MS_H, BK_MS_W, BK_MS_WH, BK_MS_WW, BK_MS_A1, BK_MS_LNG, BK_MS_LNB, BK_MS_LNEPS, BK_MS_PARM,
+       BK_MS_SHIFT_TAPS, BK_MS_SHIFT_W, BK_MS_SHIFT_B, BK_MS_EXTRA };
+#define BK_MS_FIELDS (BK_TL_FIELDS + BK_MS_EXTRA)
+int bk_msmha_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const uint64_t *w,
+                        size_t nw, bk_msmha *out, size_t max_blocks, size_t *n_blocks);
+
+/* BHViT's stage-1/2 block (biloc_core.models.bhvit.MSGDCBlock as the fused deploy runtime runs it) on B images of
+ * an H x W token grid (rows b H W + i W + j of x, width d):
+ *     n   = x * n1_s + n1_t
+ *     y_k = fl(fl(acc_k * conv_scale_k) + conv_bias_k),  acc_k = the binary 3 x 3 conv (groups, dilation dil_k) of
+ *           sign(n - thr) padded circularly in W and with zeros in H by dil_k (a zero tap counts 0)
+ *     tot = sum_k RPReLU_k(y_k)  (in k order);  x = x + (tot * mn_s + mn_t)
+ *     n2  = x * n2_s + n2_t;  x = (x + MLP(n2)) + shifts(n2)      (MLP and shifts as in bk_msmha) */
+#define BK_GC_MAX_DIL 4
+typedef struct {
+    size_t d, H, W, groups, n_dil;
+    size_t dil[BK_GC_MAX_DIL];
+    const uint64_t *conv_w[BK_GC_MAX_DIL];            /* bk_pack_conv_weights_f32 layout, (d, d / groups, 3, 3) */
+    const float *conv_scale[BK_GC_MAX_DIL], *conv_bias[BK_GC_MAX_DIL];      /* d (bias may be NULL) */
+    const float *gamma[BK_GC_MAX_DIL], *slope[BK_GC_MAX_DIL], *zeta[BK_GC_MAX_DIL]; /* d: RPReLU after each conv */
+    const float *n1_s, *n1_t, *thr, *mn_s, *mn_t, *n2_s, *n2_t;                /* d */
+    bk_block_linear fc1, fc2;                                                    /* d -> F -> d */
+    const float *ls_mlp_s, *ls_mlp_m;                                            /* d or NULL */
+    size_t shift_taps;
+    const float *shift_w, *shift_b;
+} bk_msgdc;
+
+/* n_blocks blocks (same d, H, W, F) in order on x in place; taps: per block n (T d), n2 (T d), h (T F), or NULL. */
+int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path);
+size_t bk_msgdc_tap_floats(const bk_msgdc *blocks, size_t n_blocks, size_t B);
+/* Flat description: table = {n_blocks, BK_GC_FIELDS, rows}; per row the BK_GC_* values, fc1 and fc2 as
+ * BK_LIN_FIELDS each from BK_GC_FC1, then BK_GC_MAX_DIL conv slots of BK_CV_FIELDS from BK_GC_CONV (n_dil used). */
+enum { BK_GC_D, BK_GC_FFN, BK_GC_H, BK_GC_W, BK_GC_GROUPS, BK_GC_NDIL, BK_GC_N1S, BK_GC_N1T, BK_GC_THR, BK_GC_MNS,
+       BK_GC_MNT, BK_GC_N2S, BK_GC_N2T, BK_GC_LSMS, BK_GC_LSMM, BK_GC_SHIFT_TAPS, BK_GC_SHIFT_W, BK_GC_SHIFT_B,
+       BK_GC_FC1 };
+enum { BK_CV_DIL, BK_CV_W, BK_CV_SCALE, BK_CV_BIAS, BK_CV_GAMMA, BK_CV_SLOPE, BK_CV_ZETA, BK_CV_FIELDS };
+#define BK_GC_CONV (BK_GC_FC1 + 2 * BK_LIN_FIELDS)
+#define BK_GC_FIELDS (BK_GC_CONV + BK_GC_MAX_DIL * BK_CV_FIELDS)
+int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const uint64_t *w,
+                        size_t nw, bk_msgdc *out, size_t max_blocks, size_t *n_blocks);
+
 /* ---- peak measurement ---- */
 /* sum over reps of sum_k popcount(a[k] XOR b[k]) (n words) with the path's plain XOR + popcount + ADD stream. */
 uint64_t bk_stream_xor_popcount(const uint64_t *a, const uint64_t *b, size_t n, size_t reps, int path);

@@ -682,24 +682,25 @@ int bk_conv2d(const bk_conv_desc *d, int path, int threads) {
             for (oc = 0; oc < cout_g; ++oc) {
                 for (k = 0; k < kwg; ++k) colw[k] = blk[((oc / BK_NR) * kwg + k) * BK_NR + (oc % BK_NR)];
                 colw[kwg] = 0;
-                for (t = 0; t < taps; ++t)
-                    tapsum[(g * cout_g + oc) * taps + t] =
+                for (t = 0; t < taps; ++t) /* [tap][output channel]: the per-pixel sums below run along oc */
+                    tapsum[t * d->Cout + g * cout_g + oc] =
                         (int32_t)cin_g - 2 * (int32_t)bk_pop_range(colw, t * cin_g, cin_g);
             }
         }
         for (oh = 0; oh < OH; ++oh)
             for (ow = 0; ow < OW; ++ow) {
                 const uint8_t *vt = valid + (oh * OW + ow) * taps;
+                int32_t *c0 = corr + (oh * OW + ow) * d->Cout; /* image 0's row; the others are copies */
                 size_t oc;
                 int border = 0;
                 for (t = 0; t < taps; ++t) border |= !vt[t];
                 if (!border) continue;
-                for (oc = 0; oc < d->Cout; ++oc) {
-                    int32_t s = 0;
-                    for (t = 0; t < taps; ++t)
-                        if (!vt[t]) s += tapsum[oc * taps + t];
-                    for (n = 0; n < d->N; ++n) corr[((n * OH + oh) * OW + ow) * d->Cout + oc] = s;
-                }
+                for (t = 0; t < taps; ++t) /* sum over the padded taps, one contiguous row of Cout per tap */
+                    if (!vt[t]) {
+                        const int32_t *ts = tapsum + t * d->Cout;
+                        for (oc = 0; oc < d->Cout; ++oc) c0[oc] += ts[oc];
+                    }
+                for (n = 1; n < d->N; ++n) memcpy(corr + ((n * OH + oh) * OW + ow) * d->Cout, c0, d->Cout * 4);
             }
     }
     /* 5. one GEMM per group into its output columns */

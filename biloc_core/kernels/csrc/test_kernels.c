@@ -2,6 +2,7 @@
  * Exit status 0 when every check passes; prints one line per failed check and a summary. */
 #include "bitkernels.h"
 
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -260,6 +261,521 @@ static void test_stream(int path) {
     }
 }
 
+/* ---- whole transformer layers (bk_transformer_f32) against a naive float reference of the same math ---- */
+typedef struct {
+    float *wf; /* (N, K) float weights whose signs are the binary weight */
+    uint64_t *panels;
+    float *vec[8]; /* offset, scale, bias, bn_s, bn_t, gamma, slope, zeta */
+} tl_lin;
+
+static float *rnd_vec(size_t n, float lo, float hi) {
+    float *v = malloc(sizeof(float) * n);
+    size_t i;
+    for (i = 0; i < n; ++i) v[i] = lo + (hi - lo) * (float)(rnd() % 10007) / 10006.0f;
+    return v;
+}
+
+static void tl_lin_make(tl_lin *t, bk_block_linear *b, size_t N, size_t K, int with_bias) {
+    t->wf = rnd_vec(N * K, -1.0f, 1.0f);
+    t->panels = malloc(8 * bk_panel_words(N, bk_words(K)));
+    bk_pack_panels_f32(t->wf, N, K, (ptrdiff_t)K, 1, t->panels);
+    t->vec[0] = rnd_vec(K, -0.3f, 0.3f), t->vec[1] = rnd_vec(N, 0.01f, 0.2f);
+    t->vec[2] = with_bias ? rnd_vec(N, -0.2f, 0.2f) : NULL;
+    t->vec[3] = rnd_vec(N, 0.5f, 1.5f), t->vec[4] = rnd_vec(N, -0.3f, 0.3f), t->vec[5] = rnd_vec(N, -0.2f, 0.2f);
+    t->vec[6] = rnd_vec(N, 0.05f, 0.5f), t->vec[7] = rnd_vec(N, -0.2f, 0.2f);
+    memset(b, 0, sizeof(*b));
+    b->w = t->panels, b->N = N, b->K = K, b->offset = t->vec[0], b->scale = t->vec[1], b->bias = t->vec[2];
+    b->bn_s = t->vec[3], b->bn_t = t->vec[4], b->gamma = t->vec[5], b->slope = t->vec[6], b->zeta = t->vec[7];
+}
+
+static void tl_lin_free(tl_lin *t) {
+    int i;
+    free(t->wf), free(t->panels);
+    for (i = 0; i < 8; ++i) free(t->vec[i]);
+}
+
+static float ref_rprelu(float t, float g, float s, float z) {
+    const float u = t - g;
+    return (u >= 0.0f ? u : s * u) + z;
+}
+
+/* out = RPReLU(BN(Lin x) + res[j mod P]) from float weights: the integer dot product by +-1 products */
+static void ref_block_linear(const tl_lin *t, const bk_block_linear *b, const float *x, size_t M, const float *res,
+                             size_t P, float *out) {
+    size_t i, j, k;
+    for (i = 0; i < M; ++i)
+        for (j = 0; j < b->N; ++j) {
+            long acc = 0;
+            float y, a;
+            for (k = 0; k < b->K; ++k) acc += sgn(x[i * b->K + k] - b->offset[k]) * sgn(t->wf[j * b->K + k]);
+            y = (float)acc * b->scale[j];
+            if (b->bias) y = y + b->bias[j];
+            a = y * b->bn_s[j];
+            a = a + b->bn_t[j];
+            a = a + res[i * P + j % P];
+            out[i * b->N + j] = ref_rprelu(a, b->gamma[j], b->slope[j], b->zeta[j]);
+        }
+}
+
+/* c (Bs L, d) = the binary self-attention of l on n (Bs sequences of L rows), q, k, v kept for the context */
+static void ref_attention(const bk_tlayer *l, tl_lin *lins, const float *n, size_t Bs, size_t L, float *c) {
+    const size_t T = Bs * L, d = l->d, dh = d / l->heads;
+    float *q = malloc(4 * T * d), *k = malloc(4 * T * d), *v = malloc(4 * T * d);
+    const float sq = (float)sqrt((double)dh);
+    size_t b, hd, i, j, e;
+    ref_block_linear(&lins[0], &l->q, n, T, n, d, q);
+    ref_block_linear(&lins[1], &l->k, n, T, n, d, k);
+    ref_block_linear(&lins[2], &l->v, n, T, n, d, v);
+    for (b = 0; b < Bs; ++b)
+        for (hd = 0; hd < l->heads; ++hd)
+            for (i = 0; i < L; ++i) {
+                float p[16], mx, sum = 0.0f;
+                for (j = 0; j < L; ++j) {
+                    long s = 0;
+                    for (e = 0; e < dh; ++e) {
+                        const size_t qi = (b * L + i) * d + hd * dh + e, ki = (b * L + j) * d + hd * dh + e;
+                        s += sgn(q[qi] - l->thr_q[qi % d]) * sgn(k[ki] - l->thr_k[ki % d]);
+                    }
+                    p[j] = (float)s / sq;
+                }
+                mx = p[0];
+                for (j = 1; j < L; ++j) mx = p[j] > mx ? p[j] : mx;
+                for (j = 0; j < L; ++j) sum = sum + (p[j] = expf(p[j] - mx));
+                for (j = 0; j < L; ++j) {
+                    float w = l->level_mult * (p[j] / sum);
+                    w = w / l->level_alpha[hd];
+                    w = nearbyintf(w + l->level_zp[hd]);
+                    p[j] = w < 0.0f ? 0.0f : (w > (float)l->planes ? (float)l->planes : w);
+                }
+                for (e = 0; e < dh; ++e) {
+                    long s = 0;
+                    for (j = 0; j < L; ++j) {
+                        const size_t vi = (b * L + j) * d + hd * dh + e;
+                        s += (long)p[j] * sgn(v[vi] - l->thr_v[vi % d]);
+                    }
+                    c[(b * L + i) * d + hd * dh + e] = (float)s * l->level_alpha[hd];
+                }
+            }
+    for (e = 0; e < T * d; ++e) {
+        float t = c[e] * l->ctx_s[e % d];
+        t = t + l->ctx_t[e % d];
+        t = ((t + q[e]) + k[e]) + v[e];
+        c[e] = ref_rprelu(t, l->ctx_gamma[e % d], l->ctx_slope[e % d], l->ctx_zeta[e % d]);
+    }
+    free(q), free(k), free(v);
+}
+
+/* x (T, d) += LS(RPReLU(BN(Lin_o c) + c)) */
+static void ref_projection(const bk_tlayer *l, tl_lin *lins, const float *c, size_t T, float *x) {
+    const size_t d = l->d;
+    float *o = malloc(4 * T * d);
+    size_t e;
+    ref_block_linear(&lins[3], &l->o, c, T, c, d, o);
+    for (e = 0; e < T * d; ++e) {
+        float y = o[e];
+        if (l->ls_attn_s) y = y * l->ls_attn_s[e % d], y = y + l->ls_attn_m[e % d];
+        x[e] = x[e] + y;
+    }
+    free(o);
+}
+
+/* y (T, d) = LS(RPReLU(BN(fc2 h) + mean_r(h))), h = RPReLU(BN(fc1 n) + repeat_r(n)) */
+static void ref_mlp(const bk_tlayer *l, tl_lin *lins, const float *n, size_t T, float *y) {
+    const size_t d = l->d, F = l->ffn, r = F / d;
+    float *h = malloc(4 * T * F), *pool = calloc(T * d, 4);
+    size_t i, j, u, e;
+    ref_block_linear(&lins[4], &l->fc1, n, T, n, d, h);
+    for (i = 0; i < T; ++i)
+        for (j = 0; j < d; ++j) {
+            float s = h[i * F + j * r];
+            for (u = 1; u < r; ++u) s = s + h[i * F + j * r + u];
+            pool[i * d + j] = s / (float)r;
+        }
+    ref_block_linear(&lins[5], &l->fc2, h, T, pool, d, y);
+    for (e = 0; e < T * d && l->ls_mlp_s; ++e) y[e] = y[e] * l->ls_mlp_s[e % d], y[e] = y[e] + l->ls_mlp_m[e % d];
+    free(h), free(pool);
+}
+
+static void ref_affine(const float *x, size_t T, size_t d, const float *s, const float *t, float *out) {
+    size_t e;
+    for (e = 0; e < T * d; ++e) out[e] = x[e] * s[e % d], out[e] = out[e] + t[e % d];
+}
+
+static void ref_transformer(const bk_tlayer *l, tl_lin *lins, float *x, size_t B, size_t L) {
+    const size_t T = B * L, d = l->d;
+    float *n = malloc(4 * T * d), *c = malloc(4 * T * d), *y = malloc(4 * T * d);
+    size_t e;
+    ref_affine(x, T, d, l->n1_s, l->n1_t, n);
+    ref_attention(l, lins, n, B, L, c);
+    ref_projection(l, lins, c, T, x);
+    ref_affine(x, T, d, l->n2_s, l->n2_t, n);
+    ref_mlp(l, lins, n, T, y);
+    for (e = 0; e < T * d; ++e) x[e] = x[e] + y[e];
+    free(n), free(c), free(y);
+}
+
+/* BHViT's MSMHA block, written from the math of bitkernels.h (grid (B, H, W, d) row-major tokens) */
+static void ref_msmha(const bk_msmha *m, tl_lin *lins, float *x, size_t B) {
+    const bk_tlayer *l = &m->t;
+    const size_t d = l->d, H = m->H, W = m->W, wh = m->wh, ww = m->ww, gh = H / wh, gw = W / ww, nw = gh * gw;
+    const size_t L = wh * ww + nw, T = B * H * W, R = (m->shift_taps - 1) / 2;
+    float *n = malloc(4 * T * d), *seq = malloc(4 * B * nw * L * d), *c = malloc(4 * B * nw * L * d);
+    float *glob = malloc(4 * B * nw * d), *g = malloc(4 * B * nw * d), *mm = malloc(4 * T * d), *y = malloc(4 * T * d);
+    size_t b, wy, wx, a, j, ch, i, t;
+    ref_affine(x, T, d, l->n1_s, l->n1_t, n);
+    for (b = 0; b < B; ++b)
+        for (wy = 0; wy < gh; ++wy)
+            for (wx = 0; wx < gw; ++wx)
+                for (ch = 0; ch < d; ++ch) {
+                    float mx = -INFINITY, s = 0.0f, one_a = 1.0f - m->a1[ch];
+                    for (a = 0; a < wh; ++a)
+                        for (j = 0; j < ww; ++j) {
+                            const float v = n[((b * H + wy * wh + a) * W + wx * ww + j) * d + ch];
+                            mx = v > mx ? v : mx;
+                            s = s + v;
+                        }
+                    glob[(b * nw + wy * gw + wx) * d + ch] = m->a1[ch] * mx + one_a * (s / (float)(wh * ww));
+                }
+    for (b = 0; b < B; ++b)
+        for (wy = 0; wy < gh; ++wy)
+            for (wx = 0; wx < gw; ++wx) {
+                const size_t s0 = (b * nw + wy * gw + wx) * L;
+                for (i = 0; i < L; ++i) {
+                    const float *src = i < wh * ww ? n + ((b * H + wy * wh + i / ww) * W + wx * ww + i % ww) * d
+                                                   : glob + (b * nw + i - wh * ww) * d;
+                    double mean = 0.0, var = 0.0;
+                    float rstd, sh;
+                    for (ch = 0; ch < d; ++ch) mean += src[ch];
+                    mean /= (double)d;
+                    for (ch = 0; ch < d; ++ch) var += (src[ch] - mean) * (src[ch] - mean);
+                    rstd = (float)(1.0 / sqrt(var / (double)d + (double)m->ln_eps));
+                    sh = -rstd * (float)mean;
+                    for (ch = 0; ch < d; ++ch) {
+                        float v = src[ch] * rstd + sh;
+                        seq[(s0 + i) * d + ch] = v * m->ln_g[ch] + m->ln_b[ch];
+                    }
+                }
+            }
+    ref_attention(l, lins, seq, B * nw, L, c);
+    for (b = 0; b < B; ++b)
+        for (i = 0; i < nw; ++i)
+            for (ch = 0; ch < d; ++ch) {
+                float s = 0.0f;
+                for (j = 0; j < nw; ++j) s = s + c[((b * nw + j) * L + wh * ww + i) * d + ch];
+                g[(b * nw + i) * d + ch] = s / (float)nw;
+            }
+    for (b = 0; b < B; ++b)
+        for (i = 0; i < H; ++i)
+            for (j = 0; j < W; ++j)
+                for (ch = 0; ch < d; ++ch) { /* integer window ratios: nearest = floor division */
+                    const size_t win = (i / wh) * gw + j / ww, pos = (i % wh) * ww + j % ww;
+                    const float loc = c[((b * nw + win) * L + pos) * d + ch], gv = g[(b * nw + win) * d + ch];
+                    const float one_p = 1.0f - m->parm[ch];
+                    mm[((b * H + i) * W + j) * d + ch] = m->parm[ch] * loc + one_p * gv;
+                }
+    ref_projection(l, lins, mm, T, x);
+    ref_affine(x, T, d, l->n2_s, l->n2_t, n);
+    ref_mlp(l, lins, n, T, y);
+    for (b = 0; b < B; ++b)
+        for (i = 0; i < H; ++i)
+            for (j = 0; j < W; ++j)
+                for (ch = 0; ch < d; ++ch) {
+                    const size_t e = ((b * H + i) * W + j) * d + ch;
+                    float acc = 0.0f, v = x[e] + y[e];
+                    if (m->shift_taps) {
+                        for (t = 0; t < m->shift_taps; ++t)
+                            acc = acc + m->shift_w[ch * m->shift_taps + t] *
+                                            n[((b * H + i) * W + (j + W + t - R) % W) * d + ch];
+                        v = v + (acc + m->shift_b[ch]);
+                    }
+                    x[e] = v;
+                }
+    free(n), free(seq), free(c), free(glob), free(g), free(mm), free(y);
+}
+
+/* a random layer: vecs[0..15] and lins[0..5] are allocated for it */
+static void make_layer(bk_tlayer *l, tl_lin *lins, float **vecs, size_t d, size_t heads, size_t F, int two_bit,
+                       int with_ls) {
+    memset(l, 0, sizeof(*l));
+    l->d = d, l->heads = heads, l->ffn = F, l->planes = two_bit ? 3 : 1, l->level_mult = two_bit ? 3.0f : 1.0f;
+    vecs[0] = rnd_vec(d, 0.5f, 1.5f), vecs[1] = rnd_vec(d, -0.3f, 0.3f);
+    vecs[2] = rnd_vec(d, 0.5f, 1.5f), vecs[3] = rnd_vec(d, -0.3f, 0.3f);
+    vecs[4] = rnd_vec(d, -0.3f, 0.3f), vecs[5] = rnd_vec(d, -0.3f, 0.3f), vecs[6] = rnd_vec(d, -0.3f, 0.3f);
+    /* 1-bit: alpha near the softmax values so that both levels occur; 2-bit: steps of ~1/3 */
+    vecs[7] = two_bit ? rnd_vec(heads, 0.2f, 0.6f) : rnd_vec(heads, 0.3f, 0.9f);
+    vecs[8] = two_bit ? rnd_vec(heads, -0.5f, 0.5f) : rnd_vec(heads, 0.0f, 0.0f);
+    vecs[9] = rnd_vec(d, 0.5f, 1.5f), vecs[10] = rnd_vec(d, -0.3f, 0.3f);
+    vecs[11] = rnd_vec(d, -0.2f, 0.2f), vecs[12] = rnd_vec(d, 0.05f, 0.5f), vecs[13] = rnd_vec(d, -0.2f, 0.2f);
+    vecs[14] = rnd_vec(d, 0.05f, 0.2f), vecs[15] = rnd_vec(d, -0.1f, 0.1f);
+    l->n1_s = vecs[0], l->n1_t = vecs[1], l->n2_s = vecs[2], l->n2_t = vecs[3];
+    l->thr_q = vecs[4], l->thr_k = vecs[5], l->thr_v = vecs[6];
+    l->level_alpha = vecs[7], l->level_zp = vecs[8];
+    l->ctx_s = vecs[9], l->ctx_t = vecs[10];
+    l->ctx_gamma = vecs[11], l->ctx_slope = vecs[12], l->ctx_zeta = vecs[13];
+    if (with_ls) {
+        l->ls_attn_s = vecs[14], l->ls_attn_m = vecs[15];
+        l->ls_mlp_s = vecs[15], l->ls_mlp_m = vecs[14];
+    }
+    tl_lin_make(&lins[0], &l->q, d, d, 1);
+    tl_lin_make(&lins[1], &l->k, d, d, 0);
+    tl_lin_make(&lins[2], &l->v, d, d, 1);
+    tl_lin_make(&lins[3], &l->o, d, d, 1);
+    tl_lin_make(&lins[4], &l->fc1, F, d, 1);
+    tl_lin_make(&lins[5], &l->fc2, d, F, 1);
+}
+
+static void test_msmha(int path) {
+    enum { NB = 2 };
+    static const size_t geoms[4][4] = {{2, 8, 2, 4}, {1, 4, 1, 4}, {4, 6, 2, 3}, {2, 4, 1, 2}}; /* H, W, wh, ww */
+    const size_t *gm = geoms[rnd() % 4];
+    const size_t heads = rnd_in(1, 3), dh = rnd_in(3, 20), d = heads * dh, F = d * rnd_in(1, 2), B = rnd_in(1, 3);
+    const size_t T = B * gm[0] * gm[1], taps_n = (size_t)(1 + 2 * (rnd() % 3)); /* 1, 3 or 5 shift taps */
+    const int two_bit = (int)(rnd() & 1), with_shift = (int)(rnd() % 3 != 0);
+    bk_msmha blocks[NB];
+    tl_lin lins[NB][6];
+    float *vecs[NB][22], *x = rnd_vec(T * d, -2.0f, 2.0f), *xr = malloc(4 * T * d), eps = 1e-5f;
+    float *taps;
+    size_t bi, i, n_taps;
+    int ok = 1;
+    memcpy(xr, x, 4 * T * d);
+    for (bi = 0; bi < NB; ++bi) {
+        bk_msmha *m = &blocks[bi];
+        memset(m, 0, sizeof(*m));
+        make_layer(&m->t, lins[bi], vecs[bi], d, heads, F, two_bit, 1);
+        m->H = gm[0], m->W = gm[1], m->wh = gm[2], m->ww = gm[3];
+        vecs[bi][16] = rnd_vec(d, 0.0f, 1.0f), vecs[bi][17] = rnd_vec(d, 0.5f, 1.5f);
+        vecs[bi][18] = rnd_vec(d, -0.3f, 0.3f), vecs[bi][19] = rnd_vec(d, 0.0f, 1.0f);
+        vecs[bi][20] = rnd_vec(d * taps_n, -0.5f, 0.5f), vecs[bi][21] = rnd_vec(d, -0.1f, 0.1f);
+        m->a1 = vecs[bi][16], m->ln_g = vecs[bi][17], m->ln_b = vecs[bi][18], m->parm = vecs[bi][19], m->ln_eps = eps;
+        if (with_shift) m->shift_taps = taps_n, m->shift_w = vecs[bi][20], m->shift_b = vecs[bi][21];
+    }
+    n_taps = bk_msmha_tap_floats(blocks, NB, B);
+    taps = malloc(4 * n_taps);
+    CHECK(bk_msmha_f32(blocks, NB, x, B, taps, path) == BK_OK, "msmha run path=%s", bk_path_name(path));
+    for (bi = 0; bi < NB; ++bi) ref_msmha(&blocks[bi], lins[bi], xr, B);
+    for (i = 0; i < T * d; ++i) ok &= memcmp(&x[i], &xr[i], 4) == 0; /* bit-equal: same ops, same order */
+    CHECK(ok, "msmha path=%s B=%zu grid=%zux%zu window=%zux%zu d=%zu heads=%zu F=%zu planes=%d shift=%zu: differs "
+              "from the reference", bk_path_name(path), B, gm[0], gm[1], gm[2], gm[3], d, heads, F,
+          blocks[0].t.planes, blocks[0].shift_taps);
+    blocks[1].H = gm[0] + 1; /* blocks of one call share the grid */
+    CHECK(bk_msmha_f32(blocks, NB, x, B, NULL, path) == BK_ERR_ARG, "msmha: a grid change accepted");
+    for (bi = 0; bi < NB; ++bi) {
+        for (i = 0; i < 22; ++i) free(vecs[bi][i]);
+        for (i = 0; i < 6; ++i) tl_lin_free(&lins[bi][i]);
+    }
+    free(x), free(xr), free(taps);
+}
+
+static void test_transformer(int path) {
+    enum { NL = 2 };
+    const size_t heads = rnd_in(1, 4), dh = rnd_in(3, 40), d = heads * dh, F = d * rnd_in(1, 3);
+    const size_t B = rnd_in(1, 3), L = rnd_in(1, 6), T = B * L;
+    const int two_bit = (int)(rnd() & 1), with_ls = (int)(rnd() & 1);
+    bk_tlayer layers[NL];
+    tl_lin lins[NL][6];
+    float *vecs[NL][16], *x = rnd_vec(T * d, -2.0f, 2.0f), *xr = malloc(4 * T * d);
+    float *taps = malloc(4 * NL * T * (3 * d + F));
+    size_t li, i;
+    int ok = 1;
+    memcpy(xr, x, 4 * T * d);
+    for (li = 0; li < NL; ++li) make_layer(&layers[li], lins[li], vecs[li], d, heads, F, two_bit, with_ls);
+    CHECK(bk_transformer_f32(layers, NL, x, B, L, taps, path) == BK_OK, "transformer run path=%s", bk_path_name(path));
+    for (li = 0; li < NL; ++li) {
+        /* the taps hold the inputs of the layer's binary linears: the first is norm1 of the layer's input */
+        const float *tap = taps + bk_tlayer_tap_floats(layers, li, T);
+        for (i = 0; i < T * d; ++i) {
+            float nv = xr[i] * layers[li].n1_s[i % d];
+            nv = nv + layers[li].n1_t[i % d];
+            ok &= memcmp(&nv, &tap[i], 4) == 0;
+        }
+        ref_transformer(&layers[li], lins[li], xr, B, L);
+    }
+    for (i = 0; i < T * d; ++i) ok &= memcmp(&x[i], &xr[i], 4) == 0;
+    CHECK(ok, "transformer path=%s B=%zu L=%zu d=%zu heads=%zu F=%zu planes=%d ls=%d: not bit-equal to the reference",
+          bk_path_name(path), B, L, d, heads, F, layers[0].planes, with_ls);
+    /* the flat description (what the Python binding passes) gives the same layers and results */
+    {
+        const size_t nt = 2 + NL * BK_TL_FIELDS;
+        int64_t *table = malloc(8 * nt);
+        size_t nf = 0, nw = 0, got = 0, vi;
+        float *fb = malloc(4 * NL * (16 * d + 6 * 8 * F + 2 * heads + 64)), *xt = malloc(4 * T * d);
+        uint64_t *wb = malloc(8 * NL * 6 * bk_panel_words(F, bk_words(F)));
+        bk_tlayer parsed[NL];
+#define PUT(ptr, len) ((ptr) ? (memcpy(fb + nf, (ptr), 4 * (len)), nf += (len), (int64_t)(nf - (len))) : (int64_t)-1)
+        table[0] = NL, table[1] = BK_TL_FIELDS;
+        for (li = 0; li < NL; ++li) {
+            const bk_tlayer *l = &layers[li];
+            int64_t *t = table + 2 + li * BK_TL_FIELDS;
+            const bk_block_linear *lin[6];
+            t[BK_TL_D] = (int64_t)d, t[BK_TL_HEADS] = (int64_t)heads, t[BK_TL_FFN] = (int64_t)F;
+            t[BK_TL_PLANES] = l->planes, t[BK_TL_MULT] = (int64_t)l->level_mult;
+            t[BK_TL_N1S] = PUT(l->n1_s, d), t[BK_TL_N1T] = PUT(l->n1_t, d);
+            t[BK_TL_N2S] = PUT(l->n2_s, d), t[BK_TL_N2T] = PUT(l->n2_t, d);
+            t[BK_TL_THRQ] = PUT(l->thr_q, d), t[BK_TL_THRK] = PUT(l->thr_k, d), t[BK_TL_THRV] = PUT(l->thr_v, d);
+            t[BK_TL_ALPHA] = PUT(l->level_alpha, heads), t[BK_TL_ZP] = PUT(l->level_zp, heads);
+            t[BK_TL_CS] = PUT(l->ctx_s, d), t[BK_TL_CT] = PUT(l->ctx_t, d), t[BK_TL_CG] = PUT(l->ctx_gamma, d);
+            t[BK_TL_CSL] = PUT(l->ctx_slope, d), t[BK_TL_CZ] = PUT(l->ctx_zeta, d);
+            t[BK_TL_LSAS] = PUT(l->ls_attn_s, d), t[BK_TL_LSAM] = PUT(l->ls_attn_m, d);
+            t[BK_TL_LSMS] = PUT(l->ls_mlp_s, d), t[BK_TL_LSMM] = PUT(l->ls_mlp_m, d);
+            lin[0] = &l->q, lin[1] = &l->k, lin[2] = &l->v, lin[3] = &l->o, lin[4] = &l->fc1, lin[5] = &l->fc2;
+            for (vi = 0; vi < 6; ++vi) {
+                const bk_block_linear *b = lin[vi];
+                int64_t *e = t + BK_TL_LIN + vi * BK_LIN_FIELDS;
+                const size_t n_words = bk_panel_words(b->N, bk_words(b->K));
+                memcpy(wb + nw, b->w, 8 * n_words);
+                e[BK_LIN_W] = (int64_t)nw, nw += n_words;
+                e[BK_LIN_OFFSET] = PUT(b->offset, b->K), e[BK_LIN_SCALE] = PUT(b->scale, b->N);
+                e[BK_LIN_BIAS] = PUT(b->bias, b->N), e[BK_LIN_BNS] = PUT(b->bn_s, b->N);
+                e[BK_LIN_BNT] = PUT(b->bn_t, b->N), e[BK_LIN_GAMMA] = PUT(b->gamma, b->N);
+                e[BK_LIN_SLOPE] = PUT(b->slope, b->N), e[BK_LIN_ZETA] = PUT(b->zeta, b->N);
+            }
+        }
+#undef PUT
+        CHECK(bk_tlayers_from_table(table, nt, fb, nf, wb, nw, parsed, NL, &got) == BK_OK && got == NL, "table");
+        memcpy(xt, xr, 4 * T * d); /* any input: compare the parsed layers with the direct ones */
+        CHECK(bk_transformer_f32(parsed, NL, xt, B, L, NULL, path) == BK_OK, "table run");
+        CHECK(bk_transformer_f32(layers, NL, xr, B, L, NULL, path) == BK_OK, "direct run");
+        CHECK(memcmp(xt, xr, 4 * T * d) == 0, "table layers differ from the direct ones path=%s", bk_path_name(path));
+        CHECK(bk_tlayers_from_table(table, nt, fb, nf - 1, wb, nw, parsed, NL, &got) == BK_ERR_ARG,
+              "a short float blob accepted");
+        CHECK(bk_tlayers_from_table(table, nt, fb, nf, wb, nw - 1, parsed, NL, &got) == BK_ERR_ARG,
+              "a short weight blob accepted");
+        table[2 + BK_TL_N1S] = -1;
+        CHECK(bk_tlayers_from_table(table, nt, fb, nf, wb, nw, parsed, NL, &got) == BK_ERR_ARG, "NULL norm accepted");
+        free(table), free(fb), free(wb), free(xt);
+    }
+    for (li = 0; li < NL; ++li) {
+        for (i = 0; i < 16; ++i) free(vecs[li][i]);
+        for (i = 0; i < 6; ++i) tl_lin_free(&lins[li][i]);
+    }
+    free(x), free(xr), free(taps);
+}
+
+/* BHViT's MSGDC block from its math (bitkernels.h): naive dilated grouped conv of the +-1 signs, zero rows in H */
+static void test_msgdc(int path) {
+    enum { NB = 2 };
+    static const size_t geoms[3][2] = {{8, 32}, {4, 16}, {3, 7}};
+    const size_t *gm = geoms[rnd() % 3];
+    const size_t H = gm[0], W = gm[1], groups = (size_t)1 << (rnd() % 3), d = groups * rnd_in(1, 6);
+    const size_t F = d * rnd_in(1, 3), B = rnd_in(1, 2), T = B * H * W, n_dil = rnd_in(1, 3);
+    const size_t taps_n = (rnd() % 3 == 0) ? 0 : (size_t)(1 + 2 * (rnd() % 3)), cin_g = d / groups;
+    static const size_t dils[3] = {1, 3, 2};
+    bk_msgdc blocks[NB];
+    tl_lin lins[NB][6];
+    float *vecs[NB][40], *convf[NB][3];
+    float *x = rnd_vec(T * d, -2.0f, 2.0f), *xr = malloc(4 * T * d), *taps;
+    size_t bi, i, k;
+    int ok = 1;
+    memcpy(xr, x, 4 * T * d);
+    for (bi = 0; bi < NB; ++bi) {
+        bk_msgdc *g = &blocks[bi];
+        bk_tlayer tmp;
+        size_t v = 0;
+        memset(g, 0, sizeof(*g));
+        g->d = d, g->H = H, g->W = W, g->groups = groups, g->n_dil = n_dil;
+        /* the MLP as make_layer builds it (its other fields unused here) */
+        make_layer(&tmp, lins[bi], vecs[bi], d, 1, F, 0, (int)(rnd() & 1));
+        g->fc1 = tmp.fc1, g->fc2 = tmp.fc2, g->ls_mlp_s = tmp.ls_mlp_s, g->ls_mlp_m = tmp.ls_mlp_m;
+        v = 16;
+        g->n1_s = vecs[bi][v] = rnd_vec(d, 0.5f, 1.5f), ++v;
+        g->n1_t = vecs[bi][v] = rnd_vec(d, -0.3f, 0.3f), ++v;
+        g->thr = vecs[bi][v] = rnd_vec(d, -0.3f, 0.3f), ++v;
+        g->mn_s = vecs[bi][v] = rnd_vec(d, 0.5f, 1.5f), ++v;
+        g->mn_t = vecs[bi][v] = rnd_vec(d, -0.3f, 0.3f), ++v;
+        g->n2_s = vecs[bi][v] = rnd_vec(d, 0.5f, 1.5f), ++v;
+        g->n2_t = vecs[bi][v] = rnd_vec(d, -0.3f, 0.3f), ++v;
+        vecs[bi][v++] = rnd_vec(d * (taps_n ? taps_n : 1), -0.5f, 0.5f);
+        vecs[bi][v++] = rnd_vec(d, -0.1f, 0.1f);
+        if (taps_n) g->shift_taps = taps_n, g->shift_w = vecs[bi][v - 2], g->shift_b = vecs[bi][v - 1];
+        for (k = 0; k < n_dil; ++k) {
+            uint64_t *wp = malloc(8 * bk_conv_weight_words(d, cin_g, 3, 3, groups));
+            convf[bi][k] = rnd_vec(d * cin_g * 9, -1.0f, 1.0f);
+            CHECK(bk_pack_conv_weights_f32(convf[bi][k], d, cin_g, 3, 3, groups, wp, NULL) == BK_OK, "pack conv");
+            g->dil[k] = dils[k] < W ? dils[k] : 1, g->conv_w[k] = wp;
+            g->conv_scale[k] = vecs[bi][v] = rnd_vec(d, 0.01f, 0.2f), ++v;
+            g->conv_bias[k] = vecs[bi][v] = k == 1 ? NULL : rnd_vec(d, -0.2f, 0.2f), ++v;
+            g->gamma[k] = vecs[bi][v] = rnd_vec(d, -0.2f, 0.2f), ++v;
+            g->slope[k] = vecs[bi][v] = rnd_vec(d, 0.05f, 0.5f), ++v;
+            g->zeta[k] = vecs[bi][v] = rnd_vec(d, -0.2f, 0.2f), ++v;
+        }
+        for (; v < 40; ++v) vecs[bi][v] = NULL;
+    }
+    taps = malloc(4 * bk_msgdc_tap_floats(blocks, NB, B));
+    CHECK(bk_msgdc_f32(blocks, NB, x, B, taps, path) == BK_OK, "msgdc run path=%s", bk_path_name(path));
+    for (bi = 0; bi < NB; ++bi) {
+        const bk_msgdc *g = &blocks[bi];
+        const size_t R = g->shift_taps ? (g->shift_taps - 1) / 2 : 0;
+        float *n = malloc(4 * T * d), *tot = malloc(4 * T * d), *y = malloc(4 * T * d);
+        bk_tlayer tmp;
+        size_t b, r, j, c, t;
+        memset(&tmp, 0, sizeof(tmp));
+        tmp.d = d, tmp.ffn = F, tmp.fc1 = g->fc1, tmp.fc2 = g->fc2;
+        tmp.ls_mlp_s = g->ls_mlp_s, tmp.ls_mlp_m = g->ls_mlp_m;
+        ref_affine(xr, T, d, g->n1_s, g->n1_t, n);
+        for (k = 0; k < g->n_dil; ++k) {
+            const long dl = (long)g->dil[k];
+            for (b = 0; b < B; ++b)
+                for (r = 0; r < H; ++r)
+                    for (j = 0; j < W; ++j)
+                        for (c = 0; c < d; ++c) {
+                            const size_t grp = c / cin_g;
+                            long acc = 0;
+                            float yv, u, a;
+                            size_t ci, ki, kj;
+                            for (ci = 0; ci < cin_g; ++ci)
+                                for (ki = 0; ki < 3; ++ki)
+                                    for (kj = 0; kj < 3; ++kj) {
+                                        const long rr = (long)r + ((long)ki - 1) * dl;
+                                        const long jc = (long)j + ((long)kj - 1) * dl + 4 * (long)W;
+                                        const size_t jj = (size_t)(jc % (long)W); /* circular in W */
+                                        const size_t ch = grp * cin_g + ci;
+                                        if (rr < 0 || rr >= (long)H) continue; /* zero elevation padding */
+                                        acc += sgn(n[((b * H + (size_t)rr) * W + jj) * d + ch] - g->thr[ch]) *
+                                               sgn(convf[bi][k][((c * cin_g + ci) * 3 + ki) * 3 + kj]);
+                                    }
+                            yv = (float)acc * g->conv_scale[k][c];
+                            if (g->conv_bias[k]) yv = yv + g->conv_bias[k][c];
+                            u = yv - g->gamma[k][c];
+                            a = (u >= 0.0f ? u : g->slope[k][c] * u) + g->zeta[k][c];
+                            tot[((b * H + r) * W + j) * d + c] = k == 0 ? a : tot[((b * H + r) * W + j) * d + c] + a;
+                        }
+        }
+        for (i = 0; i < T * d; ++i) {
+            float v = tot[i] * g->mn_s[i % d];
+            v = v + g->mn_t[i % d];
+            xr[i] = xr[i] + v;
+        }
+        ref_affine(xr, T, d, g->n2_s, g->n2_t, n);
+        ref_mlp(&tmp, lins[bi], n, T, y);
+        for (b = 0; b < B; ++b)
+            for (r = 0; r < H; ++r)
+                for (j = 0; j < W; ++j)
+                    for (c = 0; c < d; ++c) {
+                        const size_t e = ((b * H + r) * W + j) * d + c;
+                        float acc = 0.0f, v = xr[e] + y[e];
+                        if (g->shift_taps) {
+                            for (t = 0; t < g->shift_taps; ++t)
+                                acc = acc + g->shift_w[c * g->shift_taps + t] *
+                                                n[((b * H + r) * W + (j + W + t - R) % W) * d + c];
+                            v = v + (acc + g->shift_b[c]);
+                        }
+                        xr[e] = v;
+                    }
+        free(n), free(tot), free(y);
+    }
+    for (i = 0; i < T * d; ++i) ok &= memcmp(&x[i], &xr[i], 4) == 0; /* bit-equal: same ops, same order */
+    CHECK(ok, "msgdc path=%s B=%zu grid=%zux%zu d=%zu groups=%zu F=%zu dilations=%zu shift=%zu: differs from the "
+              "reference", bk_path_name(path), B, H, W, d, groups, F, n_dil, taps_n);
+    blocks[1].dil[0] = W + 1;
+    CHECK(bk_msgdc_f32(blocks, NB, x, B, NULL, path) == BK_ERR_ARG, "msgdc: a dilation wider than the grid accepted");
+    for (bi = 0; bi < NB; ++bi) {
+        for (i = 0; i < 40; ++i) free(vecs[bi][i]);
+        for (i = 0; i < 6; ++i) tl_lin_free(&lins[bi][i]);
+        for (k = 0; k < n_dil; ++k) free(convf[bi][k]), free((void *)blocks[bi].conv_w[k]);
+    }
+    free(x), free(xr), free(taps);
+}
+
 int main(void) {
     int path, tested = 0, trial;
     printf("compiled paths:");
@@ -279,6 +795,7 @@ int main(void) {
         }
         for (trial = 0; trial < 25; ++trial) test_conv(path, trial % 5 == 4 ? 2 : 1);
         test_stream(path);
+        for (trial = 0; trial < 12; ++trial) test_transformer(path), test_msmha(path), test_msgdc(path);
         printf("path %-6s checked\n", bk_path_name(path));
     }
     CHECK(bk_resolve_path(99) == BK_ERR_ARG, "bad path id accepted");
