@@ -99,3 +99,21 @@ def test_errors() -> None:
         PoseDenoiser(8, d_model=16, layers=1, heads=2, ffn_dim=32, binary_options={"norm": "ln"})
     with pytest.raises(ConfigError, match="unknown binary decoder options"):
         PoseDenoiser(8, d_model=16, layers=1, heads=2, ffn_dim=32, binary=True, binary_options={"foo": 1})
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_folding_a_feature_standardisation_keeps_the_function(binary: bool) -> None:
+    torch.manual_seed(3)
+    d = PoseDenoiser(8, d_model=16, layers=1, heads=2, ffn_dim=32, binary=binary).eval()
+    x, t, z = torch.randn(5, 3, 6), torch.randint(0, 100, (5,)), 0.1 * torch.randn(5, 3, 8) + 2.0
+    mean, std = z.reshape(-1, 8).mean(0), z.reshape(-1, 8).std(0)
+    n_params = sum(p.numel() for p in d.parameters())
+    with torch.no_grad():
+        ref = d(x, t, (z - mean) / std)
+        d.fold_feature_standardisation(mean, std)
+        torch.testing.assert_close(d(x, t, z), ref, rtol=1e-4, atol=1e-4)
+    assert sum(p.numel() for p in d.parameters()) == n_params
+    with pytest.raises(ConfigError, match="shape"):
+        d.fold_feature_standardisation(mean[:4], std)
+    with pytest.raises(ConfigError, match="positive"):
+        d.fold_feature_standardisation(mean, torch.zeros(8))

@@ -79,6 +79,29 @@ def test_loss_is_diffloc_l1(model) -> None:
         model.loss({"features": feats, "poses": torch.zeros(2, 3, 7)})
 
 
+def test_loss_noise_scale_widens_the_noise_it_predicts(model) -> None:
+    model.eval()
+    feats, poses = torch.randn(4, 3, model.feature_dim), torch.randn(4, 3, 6)
+    with torch.no_grad():
+        plain = model.loss({"features": feats, "poses": poses}, generator=torch.Generator().manual_seed(2))
+        zero = model.loss(
+            {"features": feats, "poses": poses}, generator=torch.Generator().manual_seed(2), noise_scale=0.0
+        )
+        wide = model.loss(
+            {"features": feats, "poses": poses}, generator=torch.Generator().manual_seed(2), noise_scale=1.0
+        )
+        g = torch.Generator().manual_seed(2)
+        t = torch.randint(0, 100, (4,), generator=g)
+        noise = torch.randn(4, 3, 6, generator=g)
+        noise = noise * (1.0 + torch.rand((4, 1, 1), generator=g))  # per-sample scale in [1, 2)
+        eps = model.denoiser(model.schedule.q_sample(poses, t, noise), t, feats)
+    assert zero["loss"].item() == plain["loss"].item()
+    assert wide["noise_l1"].item() == pytest.approx((eps - noise).abs().mean().item(), rel=1e-5)
+    assert wide["noise_l1"].item() != plain["noise_l1"].item()
+    with pytest.raises(ConfigError, match="noise_scale"):
+        model.loss({"features": feats, "poses": poses}, noise_scale=-0.5)
+
+
 def test_decode_validates_shapes(model) -> None:
     with pytest.raises(ConfigError, match="window features"):
         model.decode(torch.zeros(1, 2, model.feature_dim))

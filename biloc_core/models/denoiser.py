@@ -162,6 +162,29 @@ class PoseDenoiser(nn.Module):
             nn.Linear(d_model, head_hidden), nn.LayerNorm(head_hidden), nn.ReLU(), nn.Linear(head_hidden, POSE_DIM)
         )
 
+    def fold_feature_standardisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Fold a fixed per-channel feature standardisation into ``input_proj`` (in place, exact up to rounding).
+
+        A denoiser trained on ``(z - mean) / std`` (mean, std (D,) constants, e.g. the training frames' feature
+        statistics, a reparameterisation that keeps the decoder's input well scaled while the encoder is young)
+        afterwards computes the same function of the raw z: the feature columns W_z of ``input_proj`` become
+        W_z / std and its bias b - (W_z / std) mean. No parameter, buffer or operation is added, so model files and
+        the deploy runtime see the unchanged architecture.
+        """
+        if mean.shape != (self.feature_dim,) or std.shape != (self.feature_dim,):
+            raise ConfigError(
+                f"expected feature mean and std of shape ({self.feature_dim},), got {tuple(mean.shape)}, "
+                f"{tuple(std.shape)}"
+            )
+        if not bool((std > 0).all()):
+            raise ConfigError("feature std must be positive in every channel")
+        start = self.pose_embed.out_dim(POSE_DIM) + self.time_embed.out_dim
+        cols = slice(start, start + self.feature_dim)
+        with torch.no_grad():
+            w = self.input_proj.weight[:, cols] / std.to(self.input_proj.weight)
+            self.input_proj.weight[:, cols] = w
+            self.input_proj.bias -= w @ mean.to(w)
+
     def forward(self, x: torch.Tensor, t: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         if x.ndim != 3 or x.shape[-1] != POSE_DIM:
             raise ConfigError(f"expected poses (M, N, {POSE_DIM}), got {tuple(x.shape)}")

@@ -117,6 +117,7 @@ class Localizer(nn.Module):
         noise_samples: int = 1,
         generator: torch.Generator | None = None,
         timesteps: Sequence[int] | None = None,
+        noise_scale: float = 0.0,
     ) -> dict[str, torch.Tensor]:
         """DiffLoc's loss on a batch of windows.
 
@@ -124,7 +125,13 @@ class Localizer(nn.Module):
         (B, 3, D) (precomputed with :meth:`encode`, e.g. to encode each distinct frame once). With
         ``noise_samples`` = S every window is diffused S times (independent t and noise) per encoder pass.
         t is drawn uniformly from [0, T) (DiffLoc) or, with ``timesteps``, uniformly from those values (e.g. the
-        DDIM schedule's, to fit exactly the steps a decode visits).
+        DDIM schedule's, to fit exactly the steps a decode visits; a value listed n times is drawn n times as often).
+        ``noise_scale`` = c > 0 widens the noise: every diffused sample's eps ~ N(0, I) is multiplied by its own
+        (1 + c u), u ~ U[0, 1), and the network must predict that scaled noise (the true noise of its x_t). This
+        counters DDIM's exposure bias (cf. DDPM-IP, Ning et al. 2023): along a 10-step chain the x0 errors of the
+        early steps reappear as extra noise in x_t, which the network then meets outside the N(0, I) it was trained
+        on. The exact noise predictor of a pose that the features determine is the same for any noise scale.
+        c = 0 (default) is DiffLoc's loss and draws nothing extra.
         Returns {"loss", "noise_l1", "delta_l1", "features" (B, 3, D)}:
         loss = mean|eps_hat - eps| + mean|diff(eps_hat) - diff(eps)| (frame-to-frame differences along the window).
         """
@@ -144,6 +151,11 @@ class Localizer(nn.Module):
                 raise ConfigError(f"timesteps must lie in [0, {self.schedule.timesteps}), got {list(timesteps)}")
             t = choices[torch.randint(0, choices.numel(), (m,), generator=generator, device=x0.device)]
         noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+        if noise_scale < 0:
+            raise ConfigError(f"noise_scale must be >= 0, got {noise_scale}")
+        if noise_scale > 0:
+            u = torch.rand((m, 1, 1), generator=generator, device=x0.device, dtype=x0.dtype)
+            noise = noise * (1.0 + float(noise_scale) * u)
         eps_hat = self.denoiser(self.schedule.q_sample(x0, t, noise), t, z)
         noise_l1 = F.l1_loss(eps_hat, noise)
         delta_l1 = F.l1_loss(eps_hat[:, 1:] - eps_hat[:, :-1], noise[:, 1:] - noise[:, :-1])
