@@ -74,6 +74,9 @@ class TrainSection:
         lr, weight_decay, betas: AdamW; binary latent weights get ``binary_weight_decay`` (BNN recipes: 0).
         min_lr_ratio: cosine floor as a fraction of lr.
         grad_clip: max global gradient norm (DiffLoc: 1.0); 0 disables.
+        noise_scale: c >= 0 widens each window's training noise by a factor (1 + c u), u ~ U[0, 1) (the network
+            predicts that noise; counters the 10-step DDIM chain's exposure bias, see ``Localizer.loss`` and
+            test/test_models_overfit.py); 0 = DiffLoc's loss (default).
         bf16: bf16 autocast on CPU (see docs/BENCHMARKS.md for where it helps).
         seed: seeds model init, window order, augmentation and dropout.
         teacher: path of the teacher run directory or checkpoint (student stage with aux, or teacher features).
@@ -92,6 +95,7 @@ class TrainSection:
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
     min_lr_ratio: float = 0.0
     grad_clip: float = 1.0
+    noise_scale: float = 0.0
     bf16: bool = False
     seed: int = 0
     teacher: str | None = None

@@ -300,16 +300,25 @@ class _GradGate(torch.autograd.Function):
         return grad * ctx.factor, None
 
 
-def window_noise(seed: int, epoch: int, window_ids: np.ndarray, timesteps: int) -> tuple[torch.Tensor, torch.Tensor]:
+def window_noise(
+    seed: int, epoch: int, window_ids: np.ndarray, timesteps: int, noise_scale: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-window diffusion timestep (B,) int64 and noise (B, 3, 6), each from its own generator.
 
     Seeded by (seed, epoch, window id), so a window gets the same draw whatever batch or rank it lands in.
+    ``noise_scale`` = c > 0 multiplies a window's noise by (1 + c u), u ~ U[0, 1) from the same generator (drawn
+    after t and the noise, so c = 0 gives the same draws as before the option existed); see ``train.noise_scale``.
     """
+    if noise_scale < 0:
+        raise ConfigError(f"train.noise_scale must be >= 0, got {noise_scale}")
     ts, noise = [], []
     for w in window_ids:
         g = torch.Generator().manual_seed(_mix(seed, epoch, int(w)))
         ts.append(torch.randint(0, timesteps, (1,), generator=g))
-        noise.append(torch.randn((1, WINDOW, POSE_DIM), generator=g))
+        n = torch.randn((1, WINDOW, POSE_DIM), generator=g)
+        if noise_scale > 0:
+            n = n * (1.0 + noise_scale * torch.rand((1,), generator=g))
+        noise.append(n)
     return torch.cat(ts), torch.cat(noise)
 
 
@@ -646,7 +655,9 @@ def train(
             uniq, inverse = np.unique(frames, return_inverse=True)
             images = torch.from_numpy(cache.images(uniq)).to(device, non_blocking=True)
             inv = torch.from_numpy(inverse.reshape(frames.shape).astype(np.int64)).to(device)
-            tt, noise = (x.to(device) for x in window_noise(tc.seed, epoch, wid, model.schedule.timesteps))
+            tt, noise = (
+                x.to(device) for x in window_noise(tc.seed, epoch, wid, model.schedule.timesteps, tc.noise_scale)
+            )
             kwargs: dict[str, Any] = {}
             if tf is not None:
                 u = torch.from_numpy(uniq)

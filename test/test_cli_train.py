@@ -28,15 +28,17 @@ def test_train_cli_runs_a_recipe_and_resumes(tmp_path, capsys) -> None:
     (tmp_path / "r.yaml").write_text(yaml.safe_dump(recipe))
     run = tmp_path / "run"
     argv = ["train", "--config", str(tmp_path / "r.yaml"), "--out", str(run), "--no-progress"]
-    assert main(argv + ["--epochs-now", "1", "--set", "train.lr=0.002"]) == 0
+    widen = ["--set", "train.noise_scale=1.0"]  # the exposure-bias noise widening, end to end
+    assert main(argv + ["--epochs-now", "1", "--set", "train.lr=0.002"] + widen) == 0
     assert "1 epochs, 2 steps" in capsys.readouterr().out
     used = yaml.safe_load((run / "config.yaml").read_text())
     assert used["train"]["lr"] == 0.002 and used["root"] == str(tmp_path)
+    assert used["train"]["noise_scale"] == 1.0
     assert main(argv) == 2  # the run exists: refuses without --resume
     assert "--resume" in capsys.readouterr().err
-    assert main(argv + ["--resume"]) == 2  # another recipe than the run was started with
+    assert main(argv + ["--resume"] + widen) == 2  # another recipe than the run was started with
     assert "train.lr: 0.002 -> 0.001" in capsys.readouterr().err
-    assert main(argv + ["--resume", "--set", "train.lr=0.002"]) == 0
+    assert main(argv + ["--resume", "--set", "train.lr=0.002"] + widen) == 0
     assert "2 epochs, 4 steps" in capsys.readouterr().out
     steps = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in steps if r["kind"] == "step"] == [1, 2, 3, 4]

@@ -79,6 +79,21 @@ def test_window_noise_depends_only_on_seed_epoch_and_window() -> None:
     assert not torch.equal(n3[0], n2[0])
 
 
+def test_noise_scale_widens_each_window_by_one_factor_in_one_to_one_plus_c() -> None:
+    ids = np.arange(400)
+    t0, n0 = window_noise(1, 2, ids, 100)
+    t1, n1 = window_noise(1, 2, ids, 100, noise_scale=1.0)
+    assert torch.equal(t0, t1)  # same timesteps, same base noise: only the per-window factor is new
+    factor = n1 / n0
+    per_window = factor.reshape(len(ids), -1)
+    assert torch.allclose(per_window, per_window[:, :1].expand_as(per_window), rtol=1e-5)
+    f = per_window[:, 0]
+    assert float(f.min()) >= 1.0 and float(f.max()) < 2.0
+    assert abs(float(f.mean()) - 1.5) < 0.05  # U[1, 2)
+    with pytest.raises(ConfigError, match="noise_scale"):
+        window_noise(1, 2, ids, 100, noise_scale=-0.5)
+
+
 def test_kill_and_resume_reproduces_the_uninterrupted_losses(drives, tmp_path) -> None:
     cfg = RunConfig.from_dict(tiny_recipe(drives, epochs=3, val_every=1))
     cfg = cfg.with_overrides([f"data.val_bags={json.dumps(drives[1:])}", f"data.cache_dir={tmp_path / 'cache'}"])
