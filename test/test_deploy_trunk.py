@@ -40,7 +40,7 @@ def _calls(model: torch.nn.Module, kinds: tuple[type, ...]) -> dict[str, int]:
 @pytest.mark.parametrize("name", STUDENTS)
 def test_trunk_equals_the_per_op_runtime_and_the_training_model(name: str) -> None:
     model = _briefly_trained(name)
-    dm, per_op = to_deploy(model), to_deploy(model, trunk=False)
+    dm, per_op = to_deploy(model, decode=False), to_deploy(model, trunk=False)  # one trunk call per step
     trunk = dm.denoiser.kernel_trunk
     assert isinstance(trunk, _KernelBlocks) and isinstance(dm.denoiser.layers, _TrunkLayers)
     assert not hasattr(per_op.denoiser, "kernel_trunk")
@@ -179,18 +179,22 @@ def test_cli_bench_model_per_op_variant_and_breakdown(capsys: pytest.CaptureFixt
     from biloc_core.cli import main
 
     argv = ["bench", "model", "--presets", "biloc-t", "--real-preset", "diffloc-t", "--steps", "1", "-k", "2"]
-    assert main([*argv, "--repeats", "2", "--per-op", "--json"]) == 0
+    assert main([*argv, "--repeats", "2", "--per-op", "--per-step", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     variants = {(r["variant"], r["basis"]) for r in res["rows"] if r["preset"] == "biloc-t"}
-    assert variants == {(v, b) for v in ("fake-quant", "deploy", "deploy-per-op") for b in ("paper", "node")}
+    kinds = ("fake-quant", "deploy", "deploy-per-op", "deploy-per-step")
+    assert variants == {(v, b) for v in kinds for b in ("paper", "node")}
     assert all(r["binary_macs_in_kernels_share"] == 1.0 for r in res["rows"] if r["variant"].startswith("deploy"))
     parts = res["breakdown"]["biloc-t"]
     cpu = parts.pop("parts_cpu_ms")
     assert set(parts) == {"encode_3_frames_p50_ms", "decode_p50_ms", "denoiser_step_p50_ms", "denoiser_trunk_p50_ms"}
     assert all(v > 0 for v in parts.values())
-    assert {"encoder.kernel_stage0", "encoder.kernel_stage3", "denoiser.kernel_trunk", "window"} <= set(cpu)
-    assert cpu["window"] >= cpu["encoder"] + cpu["denoiser.kernel_trunk"]
+    # the deploy runtime decodes in ONE C call per window (kernel_decode), not through the denoiser's trunk module
+    assert {"encoder.kernel_stage0", "encoder.kernel_stage3", "decoder.kernel_decode", "window"} <= set(cpu)
+    assert "denoiser.kernel_trunk" not in cpu and "denoiser" not in cpu
+    assert cpu["window"] >= cpu["encoder"] + cpu["decoder.kernel_decode"]
     assert res["speedups"]["biloc-t"]["deploy_vs_per_op_paper_basis"] > 0
+    assert res["speedups"]["biloc-t"]["deploy_vs_per_step_paper_basis"] > 0
 
 
 def test_a_multithreaded_runtime_keeps_the_per_op_kernels() -> None:

@@ -25,6 +25,7 @@ examples:
   biloc bench model --presets biloc --repeats 10 --json            # latency p50 / p99 (fp32, fake-quant, deploy)
   biloc bench model --presets biloc --unfused                      # + the deploy runtime before its fusion
   biloc bench model --presets biloc --per-op                       # + the fused runtime without its C blocks
+  biloc bench model --presets biloc --per-step                     # + one C trunk call per DDIM step
 """
 
 
@@ -44,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--per-op",
         action="store_true",
         help="model: also time the fused runtime with the decoder trunk and BHViT stages op by op (no C blocks)",
+    )
+    parser.add_argument(
+        "--per-step",
+        action="store_true",
+        help="model: also time the runtime with one C trunk call per DDIM step (not the whole decode as one call)",
     )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
@@ -83,19 +89,19 @@ def _model_table(res: dict) -> str:
     lines = [
         f"latency on one thread, {res['steps']} DDIM steps; paper basis = 3 encodings + decode (K = 1), "
         f"node basis = 1 encoding + decode (K = {res['hypotheses_node']}); {res['repeats']} calls each",
-        f"{'preset':<12} {'variant':<14} {'basis':<6} {'p50 ms':>9} {'p99 ms':>9} {'cpu p50 ms':>11} "
+        f"{'preset':<12} {'variant':<15} {'basis':<6} {'p50 ms':>9} {'p99 ms':>9} {'cpu p50 ms':>11} "
         f"{'binary MACs in C':>17}",
     ]
     for r in res["rows"]:
         share = r.get("binary_macs_in_kernels_share")
         lines.append(
-            f"{r['preset']:<12} {r['variant']:<14} {r['basis']:<6} {r['p50_ms']:>9.2f} {r['p99_ms']:>9.2f} "
+            f"{r['preset']:<12} {r['variant']:<15} {r['basis']:<6} {r['p50_ms']:>9.2f} {r['p99_ms']:>9.2f} "
             f"{r['cpu_p50_ms']:>11.2f} {'' if share is None else f'{100 * share:.1f} %':>17}"
         )
     for name, s in res["speedups"].items():
         v = s["deploy_vs_fake_quant_paper_basis"]
         lines.append(f"{name}: deploy vs fake-quant (paper basis, p50) {v:.2f}x")
-        for variant in ("unfused", "per-op"):
+        for variant in ("unfused", "per-op", "per-step"):
             other = s.get(f"deploy_vs_{variant.replace('-', '_')}_paper_basis")
             if other is not None:
                 lines.append(f"{name}: deploy vs deploy-{variant} (paper basis, p50) {other:.2f}x")
@@ -124,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
             max(args.repeats, 2),
             unfused=args.unfused,
             per_op=args.per_op,
+            per_step=args.per_step,
         )
         print(json.dumps(mres, indent=2) if args.json else _model_table(mres))
         return 0

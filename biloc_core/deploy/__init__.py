@@ -10,7 +10,8 @@ unpickled. At load (and in :func:`to_deploy`) :func:`~biloc_core.deploy.fused.fu
 memory (BatchNorms into the kernels' output transforms, leaner real-valued ops); the file keeps the unfused tensors.
 
 The runtime is the same :class:`~biloc_core.models.localizer.Localizer` (same encode-once / decode-window API for the
-node) whose real-valued parts run in torch and whose binary layers run in the C kernels.
+node) whose real-valued parts run in torch and whose binary layers run in the C kernels; a student's whole DDIM decode
+(its real parts included) is one C call per ``decode_window``.
 """
 
 from __future__ import annotations
@@ -59,14 +60,17 @@ __all__ = [
 ]
 
 
-def to_deploy(model: Localizer, threads: int = 1, fuse: bool = True, trunk: bool = True) -> Localizer:
+def to_deploy(
+    model: Localizer, threads: int = 1, fuse: bool = True, trunk: bool = True, decode: bool = True
+) -> Localizer:
     """A deploy copy of ``model`` (eval mode): every binary layer replaced by its kernel-backed module, every
     BatchNorm folded, and (``fuse=True``, what :func:`load_deploy` gives) the runtime fusions of
     :func:`~biloc_core.deploy.fused.fuse_runtime`; ``fuse=False`` keeps the unfused runtime (for comparisons);
     ``trunk=False`` fuses all but the whole-block C calls (the decoder trunk and BHViT's stages then run op by op,
-    for comparisons)."""
+    for comparisons); ``decode=False`` keeps one C trunk call per DDIM step instead of the whole decode as one C
+    call (for comparisons)."""
     dm = fold_batchnorms(convert_binary_layers(copy.deepcopy(model).eval(), threads))
-    return fuse_runtime(dm, trunk=trunk) if fuse else dm  # type: ignore[return-value]
+    return fuse_runtime(dm, trunk=trunk, decode=decode) if fuse else dm  # type: ignore[return-value]
 
 
 def export_deploy(model: Localizer, info: ModelInfo, path: str | os.PathLike, threads: int = 1) -> int:
@@ -131,8 +135,8 @@ def binary_mac_share(deploy_model: nn.Module, run: Callable[[], Any]) -> tuple[i
 
     def hook(mod: nn.Module, inputs: tuple[Any, ...], out: torch.Tensor) -> None:
         x = inputs[0]
-        if callable(getattr(mod, "binary_macs", None)):  # whole blocks in one C call (decoder trunk, BHViT stage)
-            macs = mod.binary_macs(x)
+        if callable(getattr(mod, "binary_macs", None)):  # one C call: decoder trunk or whole decode, BHViT stage
+            macs = mod.binary_macs(*inputs)
         elif isinstance(mod, KernelLinear):
             macs = x.numel() // x.shape[-1] * mod.in_features * mod.out_features
         elif isinstance(mod, KernelConv2d):

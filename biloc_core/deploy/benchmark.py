@@ -114,6 +114,9 @@ def _part_cpu_ms(model: Localizer, steps: int, repeats: int) -> dict[str, float]
     trunk = getattr(model.denoiser, "kernel_trunk", None)
     if trunk is not None:
         watch("denoiser.kernel_trunk", trunk)
+    whole = getattr(model, "kernel_decode", None)
+    if whole is not None:
+        watch("decoder.kernel_decode", whole)
     try:
         feats = model.encode(images).reshape(1, 3, -1)
         model.decode_window(feats, steps=steps, k=1, generator=gen)  # warm-up
@@ -128,9 +131,10 @@ def _part_cpu_ms(model: Localizer, steps: int, repeats: int) -> dict[str, float]
             h.remove()
     out = {k: 1e3 * v / repeats for k, v in sorted(acc.items())}
     out["encoder.other"] = out["encoder"] - sum(v for k, v in out.items() if k.startswith("encoder."))
-    if trunk is not None:
-        out["denoiser.other"] = out["denoiser"] - out["denoiser.kernel_trunk"]
-    out["decode.other (DDIM loop)"] = 1e3 * total / repeats - out["encoder"] - out["denoiser"]
+    if trunk is not None and "denoiser" in out:
+        out["denoiser.other"] = out["denoiser"] - out.get("denoiser.kernel_trunk", 0.0)
+    decoder = out.get("denoiser", 0.0) + out.get("decoder.kernel_decode", 0.0)
+    out["decode.other (DDIM loop)"] = 1e3 * total / repeats - out["encoder"] - decoder
     out["window"] = 1e3 * total / repeats
     return out
 
@@ -143,6 +147,7 @@ def run_model_benchmark(
     repeats: int = 10,
     unfused: bool = False,
     per_op: bool = False,
+    per_step: bool = False,
 ) -> dict[str, Any]:
     """p50 / p99 latency of ``real_preset`` in fp32 and of each student preset as fake-quant and deploy runtime.
 
@@ -150,8 +155,10 @@ def run_model_benchmark(
     :func:`~biloc_core.deploy.fused.fuse_runtime` (kernels for every binary layer, real parts as the training
     modules), timed in the same run for a side-by-side view of what the runtime fusion gains. ``per_op=True`` adds
     "deploy-per-op": the fused runtime with the decoder trunk and the BHViT stages run op by op instead of one C
-    call each (``to_deploy(trunk=False)``). ``breakdown`` holds, per student, the deploy runtime's paper basis split
-    into its three encodings and its decode (p50 of separate timings).
+    call each (``to_deploy(trunk=False)``). ``per_step=True`` adds "deploy-per-step": the decoder trunk as one C
+    call per DDIM step and the rest of each step in torch, instead of the whole decode as one C call
+    (``to_deploy(decode=False)``, the previous runtime). ``breakdown`` holds, per student, the deploy runtime's
+    paper basis split into its three encodings and its decode (p50 of separate timings).
     """
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -173,6 +180,8 @@ def run_model_benchmark(
                     variants.append(("deploy-unfused", to_deploy(student, fuse=False)))
                 if per_op:
                     variants.append(("deploy-per-op", to_deploy(student, trunk=False)))
+                if per_step:
+                    variants.append(("deploy-per-step", to_deploy(student, decode=False)))
                 for variant, m in variants:
                     for basis, fn in _bases(m, steps, k).items():
                         row = {"preset": name, "variant": variant, "basis": basis, **_latency(fn, repeats)}
@@ -194,7 +203,7 @@ def run_model_benchmark(
     for name in presets:
         fq, dep = find(name, "fake-quant", "paper"), find(name, "deploy", "paper")
         speedups[name] = {"deploy_vs_fake_quant_paper_basis": (fq / dep) if fq and dep else None}
-        for variant in ("unfused", "per-op"):
+        for variant in ("unfused", "per-op", "per-step"):
             other = find(name, f"deploy-{variant}", "paper")
             if other is not None:
                 speedups[name][f"deploy_vs_{variant.replace('-', '_')}_paper_basis"] = (other / dep) if dep else None

@@ -30,6 +30,10 @@ leaner ``forward``; what they do:
   sum orders of the shift conv and the MLP's group means). Their parameters are copied into flat blobs when
   :func:`fuse_runtime` runs (call it again after changing weights in place); ``trunk=False`` keeps the per-op
   runtime of those blocks for comparisons.
+- a localizer with such a trunk runs its WHOLE DDIM decode (every step's pose embedding, time embedding, input
+  projection, trunk, head and DDIM update, for all K hypotheses) as ONE C call (:class:`_KernelDecode`,
+  :class:`biloc_core.kernels.DecoderPlan`; ``decode=False`` keeps one trunk call per step): the same function up to
+  the rounding of the input projection's sum order, the LayerNorm's moments and libm's sin / cos / exp.
 Dropout is skipped (the deploy runtime is eval-only).
 """
 
@@ -58,8 +62,11 @@ from biloc_core.binary.quantizers import (
     TwoBitAttentionQuantizer,
 )
 from biloc_core.deploy.layers import FoldedBatchNorm, KernelAV, KernelConv2d, KernelLinear, KernelQK, _u64
+from biloc_core.diffusion import DiffusionSchedule, ddim_timesteps
+from biloc_core.errors import ConfigError
 from biloc_core.models.bhvit import MSGDC, MSMHA, MSGDCBlock, MSMHABlock, ShiftBranches
-from biloc_core.models.denoiser import TimeEmbedding
+from biloc_core.models.denoiser import POSE_DIM, HarmonicEmbedding, PoseDenoiser, TimeEmbedding
+from biloc_core.models.localizer import WINDOW, Localizer
 
 __all__ = ["fuse_runtime"]
 
@@ -480,17 +487,24 @@ class _KernelBlocks(nn.Module):
         if taps is not None and self.kind == "msgdc":
             self._msgdc_taps(torch.from_numpy(taps), sizes, b)
         elif taps is not None:
-            t, at = torch.from_numpy(taps), 0
-            for block, parts in zip(self.__dict__["_blocks"], sizes, strict=True):
-                att, proj, mlp, _, _ = _parts(block)
-                chunks = []
-                for size, width in zip(parts, (att.dim, att.dim, att.dim, mlp.fc1.out_features), strict=True):
-                    chunks.append(t[at : at + size].view(-1, width))
-                    at += size
-                seq, m, n2, hid = chunks
-                self.taps += [(att.query, seq), (att.key, seq), (att.value, seq), (proj.dense, m)]
-                self.taps += [(mlp.fc1, n2), (mlp.fc2, hid)]
+            self.taps += self.layer_taps(torch.from_numpy(taps), sizes)
         return x
+
+    def layer_taps(
+        self, t: torch.Tensor, sizes: list[tuple[int, int, int, int]]
+    ) -> list[tuple[nn.Module, torch.Tensor]]:
+        """The (kernel linear, its float input rows) pairs of one call's taps ``t`` (``kind`` "layers" / "msmha")."""
+        out, at = [], 0
+        for block, parts in zip(self.__dict__["_blocks"], sizes, strict=True):
+            att, proj, mlp, _, _ = _parts(block)
+            chunks = []
+            for size, width in zip(parts, (att.dim, att.dim, att.dim, mlp.fc1.out_features), strict=True):
+                chunks.append(t[at : at + size].view(-1, width))
+                at += size
+            seq, m, n2, hid = chunks
+            out += [(att.query, seq), (att.key, seq), (att.value, seq), (proj.dense, m)]
+            out += [(mlp.fc1, n2), (mlp.fc2, hid)]
+        return out
 
     def _msgdc_taps(self, t: torch.Tensor, sizes: list[tuple[int, int, int]], b: int) -> None:
         """Each conv's input as the per-op runtime builds it (the +-1 signs of norm1(x) - thr, padded circularly in
@@ -545,6 +559,152 @@ def _fuse_trunks(model: nn.Module) -> None:
                     _swap_in(stage, m, f"kernel_stage{s}", "msgdc")
 
 
+class _KernelDecode(nn.Module):
+    """A localizer's whole DDIM decode as ONE C call (:class:`biloc_core.kernels.DecoderPlan`): for every step the
+    harmonic pose embedding, the (cached) time embedding, the input projection of [pose, time, feature, flag], the
+    binary trunk, the real head and the DDIM update (the last step returns its x0, as
+    :meth:`~biloc_core.diffusion.DiffusionSchedule.ddim_sample`). ``forward(z (M, N, D), x_T (M, N, 6), steps)``
+    -> x0 (M, N, 6) float32.
+
+    Holds no parameters or buffers: the denoiser's real weights are copied into the plan's blob when it is built
+    (:func:`fuse_runtime`), the trunk's are its :class:`_KernelBlocks`' plan. The time embeddings and the schedule
+    coefficients of a step count are computed once by the modules themselves and kept. ``record_taps`` as for
+    :class:`_KernelBlocks` (the trunk's binary-linear inputs, step after step: the training call order).
+    """
+
+    binary = True
+    kernel = True
+
+    def __init__(self, localizer: nn.Module) -> None:
+        super().__init__()
+        den = localizer.denoiser
+        trunk = den.kernel_trunk
+        self.__dict__["_refs"] = (den, localizer.schedule, trunk)  # plain references: not submodules
+        lin1, ln, _, lin2 = den.head
+        with torch.no_grad():
+            real = {
+                "freqs": den.pose_embed.freqs, "time_dim": den.time_embed.out_dim, "feat": den.feature_dim,
+                "pivot_flag": bool(den.pivot_flag),
+                "w_in": den.input_proj.weight, "b_in": den.input_proj.bias,
+                "w_h1": lin1.weight, "b_h1": lin1.bias, "ln_g": ln.weight, "ln_b": ln.bias, "ln_eps": ln.eps,
+                "w_h2": lin2.weight, "b_h2": lin2.bias,
+            }  # fmt: skip
+            real = {k: v.detach().float().numpy() if isinstance(v, torch.Tensor) else v for k, v in real.items()}
+        self.plan = K.DecoderPlan(trunk.plan, real)
+        self.record_taps = False
+        self.taps: list[tuple[nn.Module, torch.Tensor]] = []
+        self._steps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def binary_macs(self, z: torch.Tensor, _x: torch.Tensor | None = None, steps: int = 1) -> int:
+        """Binary MACs of one decode of z (M, N, D) over ``steps`` steps (the trunk's, every step)."""
+        return self.plan.binary_macs(int(z.shape[0]), int(z.shape[1]), int(steps))
+
+    def _schedule(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """(temb (S, time_dim), coef (S, 4)) of a decode of ``steps`` DDIM steps, from the modules' own values."""
+        got = self._steps.get(steps)
+        if got is None:
+            den, sched, _ = self.__dict__["_refs"]
+            times = ddim_timesteps(sched.timesteps, steps)
+            with torch.no_grad():
+                temb = torch.cat([den.time_embed(torch.full((1,), t, dtype=torch.long)) for t in times])
+                tt = torch.tensor(times, dtype=torch.long)
+                tn = torch.tensor(times[1:] + times[-1:], dtype=torch.long)
+                coef = torch.stack(
+                    [
+                        sched.sqrt_one_minus_alpha_bar[tt],
+                        sched.sqrt_alpha_bar[tt],
+                        sched.sqrt_alpha_bar[tn],
+                        sched.sqrt_one_minus_alpha_bar[tn],
+                    ],
+                    dim=1,
+                )
+            got = (temb.float().contiguous().numpy().copy(), coef.float().contiguous().numpy().copy())
+            self._steps[steps] = got
+        return got
+
+    def forward(self, z: torch.Tensor, x_t: torch.Tensor, steps: int) -> torch.Tensor:
+        temb, coef = self._schedule(int(steps))
+        zz = z.detach().to(torch.float32).contiguous()
+        x = x_t.detach().to(torch.float32, copy=True).contiguous()
+        m, n = x.shape[:2]
+        sizes = self.plan.tap_sizes(m, n) if self.record_taps else []
+        step_floats = sum(map(sum, sizes))
+        taps = np.empty(int(steps) * step_floats, np.float32) if self.record_taps else None
+        self.plan.run(zz.numpy(), x.numpy(), temb, coef, taps)
+        if taps is not None:
+            trunk = self.__dict__["_refs"][2]
+            t = torch.from_numpy(taps)
+            for s in range(int(steps)):
+                self.taps += trunk.layer_taps(t[s * step_floats : (s + 1) * step_floats], sizes)
+        return x
+
+
+class _FusedLocalizer(Localizer):
+    """A deploy localizer whose :meth:`decode_window` is ONE C call (:class:`_KernelDecode`, ``kernel_decode``) on
+    float32 CPU features outside autograd; anything else takes :meth:`Localizer.decode_window`. Same validation, the
+    same x_T draw (``generator``) or ``x_init``, the same result up to float rounding."""
+
+    def decode_window(
+        self,
+        features: torch.Tensor,
+        steps: int | None = None,
+        k: int | None = None,
+        generator: torch.Generator | None = None,
+        x_init: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        dec = self._modules.get("kernel_decode")
+        if (
+            not isinstance(dec, _KernelDecode)
+            or features.dtype != torch.float32
+            or features.device.type != "cpu"
+            or (features.requires_grad and torch.is_grad_enabled())
+        ):
+            return Localizer.decode_window(self, features, steps, k, generator, x_init)
+        steps = self.ddim_steps if steps is None else int(steps)
+        k = self.hypotheses if k is None else int(k)
+        if features.ndim != 3 or features.shape[1] != WINDOW or features.shape[2] != self.feature_dim:
+            raise ConfigError(
+                f"expected window features (B, {WINDOW}, {self.feature_dim}), got {tuple(features.shape)}"
+            )
+        if k < 1:
+            raise ConfigError(f"hypotheses k must be >= 1, got {k}")
+        ddim_timesteps(self.schedule.timesteps, steps)  # validates steps
+        b = features.shape[0]
+        z = features.repeat_interleave(k, dim=0)
+        if x_init is None:
+            x = torch.randn((b * k, WINDOW, POSE_DIM), generator=generator, dtype=features.dtype)
+        else:
+            if tuple(x_init.shape) != (b, k, WINDOW, POSE_DIM):
+                raise ConfigError(f"x_init must be {(b, k, WINDOW, POSE_DIM)}, got {tuple(x_init.shape)}")
+            x = x_init.reshape(b * k, WINDOW, POSE_DIM)
+        return dec(z, x, steps).reshape(b, k, WINDOW, POSE_DIM)
+
+
+def _decode_fusable(loc: nn.Module) -> bool:
+    """A localizer whose whole decode the C core runs: a binary trunk in one C call, the denoiser's standard
+    embeddings / input projection / head, the standard schedule."""
+    if type(loc) not in (Localizer, _FusedLocalizer) or type(loc.schedule) is not DiffusionSchedule:
+        return False
+    den = loc.denoiser
+    if type(den) is not PoseDenoiser or not isinstance(getattr(den, "kernel_trunk", None), _KernelBlocks):
+        return False
+    head = den.head
+    return (
+        den.kernel_trunk.kind == "layers"
+        and type(den.pose_embed) is HarmonicEmbedding
+        and type(den.time_embed) is _CachedTimeEmbedding
+        and type(den.input_proj) is nn.Linear
+        and den.input_proj.bias is not None
+        and type(head) is nn.Sequential
+        and [type(m) for m in head] == [nn.Linear, nn.LayerNorm, nn.ReLU, nn.Linear]
+        and all(m.bias is not None for m in (head[0], head[3]))
+        and head[1].weight is not None
+        and head[1].bias is not None
+        and tuple(head[1].normalized_shape) == (head[0].out_features,)
+        and head[3].out_features == POSE_DIM
+    )
+
+
 def _is_folded_bn(norm: nn.Module) -> bool:
     return isinstance(norm, TokenNorm) and norm.kind == "bn" and isinstance(norm.norm, FoldedBatchNorm)
 
@@ -585,11 +745,13 @@ def _acts_ok(*acts: nn.Module) -> bool:
     return all(type(a) in (RPReLU, _FastRPReLU) for a in acts)
 
 
-def fuse_runtime(model: nn.Module, trunk: bool = True) -> nn.Module:
+def fuse_runtime(model: nn.Module, trunk: bool = True, decode: bool = True) -> nn.Module:
     """Applies the runtime fusions of the module docstring to ``model`` in place and returns it. Idempotent.
 
     ``trunk``: run each denoiser's binary encoder layers and each MSMHA stage as one C call
-    (:class:`_KernelBlocks`); False keeps the per-op runtime of those blocks (for comparisons)."""
+    (:class:`_KernelBlocks`); False keeps the per-op runtime of those blocks (for comparisons). ``decode`` (with
+    ``trunk``): run a localizer's whole DDIM decode as one C call (:class:`_KernelDecode`); False keeps one trunk
+    call per denoiser step (for comparisons)."""
     for m in list(model.modules()):
         if (
             type(m) is BinarySelfAttention
@@ -636,4 +798,11 @@ def fuse_runtime(model: nn.Module, trunk: bool = True) -> nn.Module:
             m._arrays = tuple(p.detach().numpy() for p in (m.gamma, m.slope, m.zeta))
     if trunk:
         _fuse_trunks(model)
+    for m in list(model.modules()):
+        if trunk and decode and _decode_fusable(m):
+            m.__class__ = _FusedLocalizer
+            m.kernel_decode = _KernelDecode(m)  # a submodule (cost and tap hooks see it); no parameters
+        elif type(m) is _FusedLocalizer:  # decode=False (or no fusable trunk any more): the per-step runtime
+            del m.kernel_decode
+            m.__class__ = Localizer
     return model

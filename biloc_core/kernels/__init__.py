@@ -60,6 +60,8 @@ __all__ = [
     "stream_xor_popcount",
     "thresholds_from_affine",
     "TransformerPlan",
+    "DecoderPlan",
+    "DEC_FIELDS",
     "MS_FIELDS",
     "MSGDCPlan",
     "unpack_bits",
@@ -674,6 +676,94 @@ class TransformerPlan:
             _run(_bk.msmha, x, x.shape[0], self._table, self._f, self._w, taps, pid)
         else:
             _run(_bk.transformer, x, x.shape[0], x.shape[1], self._table, self._f, self._w, taps, pid)
+        return x
+
+
+#: Fields of the real parts of :class:`DecoderPlan`, in the order of the C core's ``BK_DEC_*`` enum.
+DEC_FIELDS: tuple[str, ...] = (
+    "d", "feat", "n_freqs", "time_dim", "hidden", "pivot_flag", "freqs", "w_in", "b_in", "w_h1", "b_h1", "ln_g",
+    "ln_b", "ln_eps", "w_h2", "b_h2",
+)  # fmt: skip
+_DEC_INTS = frozenset({"d", "feat", "n_freqs", "time_dim", "hidden", "pivot_flag"})
+POSE_DIM = 6
+
+
+class DecoderPlan:
+    """The students' whole DDIM decode as ONE C call (``bk_ddim_decode_f32``; math in ``csrc/bitkernels.h``).
+
+    ``trunk``: the :class:`TransformerPlan` (kind "layers") of the binary encoder layers; ``real``: the real-valued
+    parts as float32 arrays, copied once into one blob: ``freqs`` (F,) of the harmonic pose embedding, ``w_in``
+    (d, in_dim) and ``b_in`` (d,) of the input projection (in_dim = 6 (2F + 1) + time_dim + feat + pivot_flag, the
+    [pose embedding, time embedding, feature, flag] order), the head ``w_h1`` (hidden, d), ``b_h1``, ``ln_g``,
+    ``ln_b`` (hidden,), ``ln_eps`` (float), ``w_h2`` (6, hidden), ``b_h2`` (6,), and the integers ``feat``,
+    ``time_dim``, ``pivot_flag`` (0 / 1). The weights are stored transposed (input-major) for the C loops.
+    """
+
+    def __init__(self, trunk: TransformerPlan, real: dict[str, Any]):
+        if trunk.kind != "layers" or trunk.n_layers < 1:
+            raise KernelError(f"decoder: expected a trunk of >= 1 encoder layers, found {trunk.kind} {trunk.n_layers}")
+        if _bk.decoder_fields() != len(DEC_FIELDS):
+            raise KernelError(f"decoder: the C core has {_bk.decoder_fields()} fields, expected {len(DEC_FIELDS)}")
+        self.trunk = trunk
+        d = trunk.d
+        freqs = np.asarray(real["freqs"], np.float32).reshape(-1)
+        f_, td, feat, flag = freqs.size, int(real["time_dim"]), int(real["feat"]), int(bool(real["pivot_flag"]))
+        hidden = int(np.shape(real["w_h1"])[0])
+        in_dim = POSE_DIM * (2 * f_ + 1) + td + feat + flag
+        ints = {"d": d, "feat": feat, "n_freqs": f_, "time_dim": td, "hidden": hidden, "pivot_flag": flag}
+        shapes = {
+            "freqs": (f_,), "w_in": (d, in_dim), "b_in": (d,), "w_h1": (hidden, d), "b_h1": (hidden,),
+            "ln_g": (hidden,), "ln_b": (hidden,), "ln_eps": (), "w_h2": (POSE_DIM, hidden), "b_h2": (POSE_DIM,),
+        }  # fmt: skip
+        table, floats, at = [len(DEC_FIELDS)], [], 0
+        for name in DEC_FIELDS:
+            if name in _DEC_INTS:
+                table.append(ints[name])
+                continue
+            v = np.asarray(real[name], np.float32)
+            if v.shape != shapes[name]:
+                raise KernelError(f"decoder: {name} must have shape {shapes[name]}, found {v.shape}")
+            v = np.ascontiguousarray(v.T if v.ndim == 2 else v).reshape(-1)  # (out, in) -> input-major
+            table.append(at)
+            floats.append(v)
+            at += v.size
+        self._table = np.asarray(table, np.int64)
+        self._f = np.concatenate(floats).astype(np.float32)
+        self.feat, self.time_dim = feat, td
+
+    def binary_macs(self, m: int, n: int, steps: int) -> int:
+        """Binary MACs of one decode of m sequences of n tokens over ``steps`` DDIM steps."""
+        return int(steps) * self.trunk.binary_macs(m, n)
+
+    def tap_sizes(self, m: int, n: int) -> list[tuple[int, int, int, int]]:
+        """The trunk's taps of ONE step (a decode writes ``steps`` of these, step after step)."""
+        return self.trunk.tap_sizes(m, n)
+
+    def run(
+        self,
+        z: np.ndarray,
+        x: np.ndarray,
+        temb: np.ndarray,
+        coef: np.ndarray,
+        taps: np.ndarray | None = None,
+        *,
+        path: str | None = None,
+    ) -> np.ndarray:
+        """z (M, N, feat) and x (M, N, 6) C-contiguous float32 (x_T; IN PLACE -> the final x0), temb (S, time_dim)
+        the time embeddings of the S timesteps, coef (S, 4) [sqrt(1 - a_t), sqrt(a_t), sqrt(a_next), sqrt(1 -
+        a_next)] per step (the last row's next values unused). ``taps``: None or S * sum(tap_sizes) float32."""
+        for name, a, nd in (("z", z, 3), ("x", x, 3), ("temb", temb, 2), ("coef", coef, 2)):
+            if type(a) is not np.ndarray or a.dtype != np.float32 or not a.flags.c_contiguous or a.ndim != nd:
+                raise KernelError(f"decoder: expected a C-contiguous {nd}-D float32 {name}, found {np.shape(a)}")
+        m, n = x.shape[:2]
+        s = temb.shape[0]
+        if x.shape[2] != POSE_DIM or z.shape != (m, n, self.feat):
+            raise KernelError(f"decoder: expected x ({m}, {n}, 6) and z ({m}, {n}, {self.feat}), found {z.shape}")
+        if temb.shape != (s, self.time_dim) or coef.shape != (s, 4):
+            raise KernelError(f"decoder: expected temb ({s}, {self.time_dim}) and coef ({s}, 4), found {coef.shape}")
+        t = self.trunk
+        pid = t.path_id if path is None else _pid(path)
+        _run(_bk.ddim_decode, x, z, m, n, s, temb, coef, t._table, t._f, t._w, self._table, self._f, taps, pid)
         return x
 
 

@@ -263,6 +263,43 @@ enum { BK_CV_DIL, BK_CV_W, BK_CV_SCALE, BK_CV_BIAS, BK_CV_GAMMA, BK_CV_SLOPE, BK
 int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const uint64_t *w,
                         size_t nw, bk_msgdc *out, size_t max_blocks, size_t *n_blocks);
 
+/* ---- the whole DDIM decode of the students' pose denoiser (one C call per decode) ---- */
+/* biloc_core.models.denoiser.PoseDenoiser (binary trunk) inside biloc_core.diffusion.DiffusionSchedule.ddim_sample
+ * on M sequences of N frame tokens (rows r = m N + i), S steps. Per step s (timestep t_s), per row:
+ *     e   = x_k * freqs_f  (k < 6, f < F: index k F + f);  u = [sin e (6F), cos e (6F), x (6), temb_s, z_r, flag_r]
+ *     h   = W_in u + b_in  (summed as ((b_in + W_z z_r + W_flag flag_r) + W_time temb_s) + W_harm [sin, cos, x],
+ *           each part in input order: equal to one GEMV up to the rounding of the sum order; flag_r = [i == 0])
+ *     h   = the binary trunk (bk_transformer_f32 on the M sequences)
+ *     eps = W_h2 ReLU(LayerNorm(W_h1 h + b_h1)) + b_h2                     (LayerNorm as bk_msmha's: moments in double)
+ *     x0  = (x - c1_s eps) / c0_s;  s < S - 1: x = c2_s x0 + c3_s eps       (c = coef[s]: sqrt(1 - a_t), sqrt(a_t),
+ *                                                                            sqrt(a_next), sqrt(1 - a_next))
+ * and the result is the last step's x0 (written to x). Real GEMVs are plain C loops (weights stored transposed,
+ * input-major, so each output channel's sum runs in input order); every binary product is the trunk's. */
+typedef struct {
+    const bk_tlayer *layers;
+    size_t n_layers;                 /* the binary trunk, width d */
+    size_t d, feat, n_freqs, time_dim, hidden;
+    int pivot_flag;                  /* 1: a flag input (1 on frame 0 of every sequence) follows z */
+    const float *freqs;              /* n_freqs */
+    const float *w_in_t, *b_in;      /* (in_dim, d) with in_dim = 6 (2F + 1) + time_dim + feat + pivot_flag; d */
+    const float *w_h1_t, *b_h1;      /* (d, hidden); hidden */
+    const float *ln_g, *ln_b;        /* hidden */
+    float ln_eps;
+    const float *w_h2_t, *b_h2;      /* (hidden, 6); 6 */
+} bk_decoder;
+
+/* x (M N 6): x_T in, the final x0 out; z (M N feat); temb (S, time_dim); coef (S, 4). taps (optional): per step the
+ * trunk's taps (bk_tlayer_tap_floats(layers, n_layers, M N) values), step after step. One thread. */
+int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
+                       const float *temb, const float *coef, float *taps, int path);
+/* Flat description of the real parts: table = {BK_DEC_FIELDS, then the BK_DEC_* values}; float fields are offsets
+ * into f (nf floats), LNEPS the offset of one float. The trunk comes from bk_tlayers_from_table. */
+enum { BK_DEC_D, BK_DEC_FEAT, BK_DEC_NFREQ, BK_DEC_TDIM, BK_DEC_HID, BK_DEC_PIVOT, BK_DEC_FREQS, BK_DEC_WIN,
+       BK_DEC_BIN, BK_DEC_WH1, BK_DEC_BH1, BK_DEC_LNG, BK_DEC_LNB, BK_DEC_LNEPS, BK_DEC_WH2, BK_DEC_BH2,
+       BK_DEC_FIELDS };
+int bk_decoder_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const bk_tlayer *layers,
+                          size_t n_layers, bk_decoder *out);
+
 /* ---- peak measurement ---- */
 /* sum over reps of sum_k popcount(a[k] XOR b[k]) (n words) with the path's plain XOR + popcount + ADD stream. */
 uint64_t bk_stream_xor_popcount(const uint64_t *a, const uint64_t *b, size_t n, size_t reps, int path);

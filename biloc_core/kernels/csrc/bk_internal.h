@@ -67,4 +67,7 @@ void bk_micro_neon(int op, const uint64_t *const *arows, int planes, size_t pstr
 uint64_t bk_stream_neon(const uint64_t *a, const uint64_t *b, size_t n, size_t reps);
 #endif
 
+/* Token LayerNorm of one row (bk_trunk.c): moments in double, then y = (x * rstd + (-rstd * mean)) * g + b. */
+void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y);
+
 #endif /* BILOC_BK_INTERNAL_H */

@@ -388,7 +388,7 @@ static size_t bk_nearest(size_t o, size_t in, size_t out) {
 
 /* Token LayerNorm of one row of C values: mean and biased variance accumulated in double, then torch's form
  * y = (x * rstd + (-rstd * mean)) * g + b in float32 (torch accumulates its moments differently: equal to ~1 ulp). */
-static void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y) {
+void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y) {
     double mean = 0.0, var = 0.0;
     float rstd, shift;
     size_t c;

@@ -776,6 +776,167 @@ static void test_msgdc(int path) {
     free(x), free(xr), free(taps);
 }
 
+/* ---- the whole DDIM decode (bk_ddim_decode_f32) against a naive reference of its math (bitkernels.h) ---- */
+/* W (n, K) row-major (the torch layout); out[j] = (double) acc[j] + sum_k W[j, k] in[k] in k order */
+static void ref_gemv(const float *W, size_t n, size_t ld, size_t k0, const float *in, size_t K, double *acc) {
+    size_t j, k;
+    for (j = 0; j < n; ++j)
+        for (k = 0; k < K; ++k) acc[j] += (double)in[k] * (double)W[j * ld + k0 + k];
+}
+
+static void ref_decode(const bk_decoder *dec, const float *w_in, const float *w_h1, const float *w_h2, const float *z,
+                       float *x, size_t M, size_t N, size_t S, const float *temb, const float *coef, int path) {
+    const size_t d = dec->d, F = dec->n_freqs, P = 6 * (2 * F + 1), T = M * N, hid = dec->hidden;
+    const size_t in_dim = P + dec->time_dim + dec->feat + (size_t)dec->pivot_flag;
+    float *h = malloc(4 * T * d), *u = malloc(4 * P), *y1 = malloc(4 * hid), *y2 = malloc(4 * hid);
+    float *eps = malloc(4 * T * 6);
+    double *base = malloc(8 * T * d), *tp = malloc(8 * d), *acc = malloc(8 * (d + hid));
+    size_t s, r, j, k, f;
+    for (r = 0; r < T; ++r) {
+        for (j = 0; j < d; ++j) base[r * d + j] = (double)dec->b_in[j];
+        ref_gemv(w_in, d, in_dim, P + dec->time_dim, z + r * dec->feat, dec->feat, base + r * d);
+        if (dec->pivot_flag && r % N == 0)
+            for (j = 0; j < d; ++j) base[r * d + j] += (double)w_in[j * in_dim + in_dim - 1];
+    }
+    for (s = 0; s < S; ++s) {
+        const float *c = coef + 4 * s;
+        for (j = 0; j < d; ++j) tp[j] = 0.0;
+        ref_gemv(w_in, d, in_dim, P, temb + s * dec->time_dim, dec->time_dim, tp);
+        for (r = 0; r < T; ++r) {
+            for (k = 0; k < 6; ++k) {
+                for (f = 0; f < F; ++f) {
+                    const float e = x[r * 6 + k] * dec->freqs[f];
+                    u[k * F + f] = sinf(e), u[6 * F + k * F + f] = cosf(e);
+                }
+                u[12 * F + k] = x[r * 6 + k];
+            }
+            for (j = 0; j < d; ++j) acc[j] = base[r * d + j] + tp[j];
+            ref_gemv(w_in, d, in_dim, 0, u, P, acc);
+            for (j = 0; j < d; ++j) h[r * d + j] = (float)acc[j];
+        }
+        CHECK(bk_transformer_f32(dec->layers, dec->n_layers, h, M, N, NULL, path) == BK_OK, "reference trunk");
+        for (r = 0; r < T; ++r) {
+            for (j = 0; j < hid; ++j) acc[j] = (double)dec->b_h1[j];
+            ref_gemv(w_h1, hid, d, 0, h + r * d, d, acc);
+            for (j = 0; j < hid; ++j) y1[j] = (float)acc[j];
+            { /* LayerNorm: moments in double, y = (x * rstd + (-rstd * mean)) * g + b */
+                double mean = 0.0, var = 0.0;
+                float rstd, sh;
+                for (j = 0; j < hid; ++j) mean += y1[j];
+                mean /= (double)hid;
+                for (j = 0; j < hid; ++j) var += ((double)y1[j] - mean) * ((double)y1[j] - mean);
+                rstd = (float)(1.0 / sqrt(var / (double)hid + (double)dec->ln_eps));
+                sh = -rstd * (float)mean;
+                for (j = 0; j < hid; ++j) {
+                    float v = y1[j] * rstd;
+                    v = v + sh;
+                    v = v * dec->ln_g[j];
+                    v = v + dec->ln_b[j];
+                    y2[j] = v > 0.0f ? v : 0.0f;
+                }
+            }
+            for (j = 0; j < 6; ++j) acc[j] = (double)dec->b_h2[j];
+            ref_gemv(w_h2, 6, hid, 0, y2, hid, acc);
+            for (j = 0; j < 6; ++j) eps[r * 6 + j] = (float)acc[j];
+        }
+        for (j = 0; j < T * 6; ++j) {
+            const float x0 = (x[j] - c[0] * eps[j]) / c[1];
+            x[j] = s + 1 < S ? c[2] * x0 + c[3] * eps[j] : x0;
+        }
+    }
+    free(h), free(u), free(y1), free(y2), free(eps), free(base), free(tp), free(acc);
+}
+
+static float *transposed(const float *W, size_t n, size_t K) {
+    float *t = malloc(4 * n * K);
+    size_t j, k;
+    for (j = 0; j < n; ++j)
+        for (k = 0; k < K; ++k) t[k * n + j] = W[j * K + k];
+    return t;
+}
+
+static void test_decode(int path) {
+    enum { NL = 2 };
+    const size_t heads = rnd_in(1, 3), dh = rnd_in(3, 16), d = heads * dh, F = d * rnd_in(1, 2);
+    const size_t M = rnd_in(1, 4), N = rnd_in(1, 4), T = M * N, S = rnd_in(1, 4), nf = rnd_in(0, 4);
+    const size_t td = rnd_in(0, 9), feat = rnd_in(0, 20), hid = rnd_in(2, 17);
+    const int pivot = (int)(rnd() & 1);
+    const size_t P = 6 * (2 * nf + 1), in_dim = P + td + feat + (size_t)pivot;
+    bk_tlayer layers[NL];
+    tl_lin lins[NL][6];
+    float *vecs[NL][16];
+    float *freqs = malloc(4 * (nf + 1)), *w_in = rnd_vec(d * in_dim, -0.3f, 0.3f), *b_in = rnd_vec(d, -0.5f, 0.5f);
+    float *w_h1 = rnd_vec(hid * d, -0.2f, 0.2f), *b_h1 = rnd_vec(hid, -0.2f, 0.2f), *g = rnd_vec(hid, 0.5f, 1.5f);
+    float *lb = rnd_vec(hid, -0.2f, 0.2f), *w_h2 = rnd_vec(6 * hid, -0.5f, 0.5f), *b_h2 = rnd_vec(6, -0.1f, 0.1f);
+    float *z = rnd_vec(T * feat + 1, -2.0f, 2.0f), *temb = rnd_vec(S * td + 1, -1.0f, 1.0f), *coef = malloc(16 * S);
+    float *x = rnd_vec(T * 6, -2.0f, 2.0f), *xr = malloc(4 * T * 6), *x1 = malloc(4 * T * 6), *xin = malloc(4 * T * 6);
+    float *taps = malloc(4 * S * NL * T * (3 * d + F));
+    float *wt_in = transposed(w_in, d, in_dim), *wt_h1 = transposed(w_h1, hid, d), *wt_h2 = transposed(w_h2, 6, hid);
+    bk_decoder dec;
+    size_t li, i;
+    for (i = 0; i < nf; ++i) freqs[i] = (float)(1u << i);
+    for (i = 0; i < S; ++i) { /* sqrt(1 - a), sqrt(a) of a decreasing noise level, then the next step's */
+        const float a = 0.2f + 0.7f * (float)i / (float)S, an = 0.2f + 0.7f * (float)(i + 1) / (float)S;
+        coef[4 * i] = sqrtf(1.0f - a), coef[4 * i + 1] = sqrtf(a), coef[4 * i + 2] = sqrtf(an);
+        coef[4 * i + 3] = sqrtf(1.0f - an);
+    }
+    for (li = 0; li < NL; ++li) make_layer(&layers[li], lins[li], vecs[li], d, heads, F, (int)(rnd() & 1), 0);
+    memset(&dec, 0, sizeof(dec));
+    dec.layers = layers, dec.n_layers = NL, dec.d = d, dec.feat = feat, dec.n_freqs = nf, dec.time_dim = td;
+    dec.hidden = hid, dec.pivot_flag = pivot, dec.freqs = freqs, dec.w_in_t = wt_in, dec.b_in = b_in;
+    dec.w_h1_t = wt_h1, dec.b_h1 = b_h1, dec.ln_g = g, dec.ln_b = lb, dec.ln_eps = 1e-5f, dec.w_h2_t = wt_h2;
+    dec.b_h2 = b_h2;
+    memcpy(xr, x, 4 * T * 6), memcpy(x1, x, 4 * T * 6), memcpy(xin, x, 4 * T * 6);
+    CHECK(bk_ddim_decode_f32(&dec, z, x, M, N, S, temb, coef, taps, path) == BK_OK, "decode run");
+    ref_decode(&dec, w_in, w_h1, w_h2, z, xr, M, N, S, temb, coef, path);
+    CHECK(memcmp(x, xr, 4 * T * 6) == 0, "decode path=%s M=%zu N=%zu S=%zu d=%zu F=%zu feat=%zu time=%zu hid=%zu "
+          "pivot=%d: not bit-equal to the reference", bk_path_name(path), M, N, S, d, nf, feat, td, hid, pivot);
+    /* the taps: the trunk's inputs, step after step; without taps the same result */
+    CHECK(bk_ddim_decode_f32(&dec, z, x1, M, N, S, temb, coef, NULL, path) == BK_OK &&
+              memcmp(x, x1, 4 * T * 6) == 0, "decode without taps differs");
+    {
+        int finite = 1;
+        for (i = 0; i < S * bk_tlayer_tap_floats(layers, NL, T); ++i) finite &= isfinite(taps[i]) != 0;
+        CHECK(finite, "decode taps not all written");
+    }
+    /* the flat description of the real parts */
+    {
+        int64_t table[1 + BK_DEC_FIELDS];
+        float *fb = malloc(4 * (nf + 2 * d * in_dim + d + hid * d + 4 * hid + 6 * hid + 8));
+        size_t at = 0;
+        bk_decoder parsed;
+#define PUTF(ptr, len) (memcpy(fb + at, (ptr), 4 * (len)), at += (len), (int64_t)(at - (len)))
+        table[0] = BK_DEC_FIELDS;
+        table[1 + BK_DEC_D] = (int64_t)d, table[1 + BK_DEC_FEAT] = (int64_t)feat, table[1 + BK_DEC_NFREQ] = (int64_t)nf;
+        table[1 + BK_DEC_TDIM] = (int64_t)td, table[1 + BK_DEC_HID] = (int64_t)hid, table[1 + BK_DEC_PIVOT] = pivot;
+        table[1 + BK_DEC_FREQS] = PUTF(freqs, nf), table[1 + BK_DEC_WIN] = PUTF(wt_in, d * in_dim);
+        table[1 + BK_DEC_BIN] = PUTF(b_in, d), table[1 + BK_DEC_WH1] = PUTF(wt_h1, hid * d);
+        table[1 + BK_DEC_BH1] = PUTF(b_h1, hid), table[1 + BK_DEC_LNG] = PUTF(g, hid);
+        table[1 + BK_DEC_LNB] = PUTF(lb, hid), table[1 + BK_DEC_LNEPS] = PUTF(&dec.ln_eps, 1);
+        table[1 + BK_DEC_WH2] = PUTF(wt_h2, 6 * hid), table[1 + BK_DEC_BH2] = PUTF(b_h2, 6);
+#undef PUTF
+        CHECK(bk_decoder_from_table(table, 1 + BK_DEC_FIELDS, fb, at, layers, NL, &parsed) == BK_OK, "decoder table");
+        memcpy(x1, xin, 4 * T * 6);
+        CHECK(bk_ddim_decode_f32(&parsed, z, x1, M, N, S, temb, coef, NULL, path) == BK_OK &&
+                  memcmp(x, x1, 4 * T * 6) == 0, "table decoder differs from the direct one");
+        CHECK(bk_decoder_from_table(table, 1 + BK_DEC_FIELDS, fb, at - 1, layers, NL, &parsed) == BK_ERR_ARG,
+              "a short float blob accepted");
+        table[1 + BK_DEC_PIVOT] = 2;
+        CHECK(bk_decoder_from_table(table, 1 + BK_DEC_FIELDS, fb, at, layers, NL, &parsed) == BK_ERR_ARG,
+              "a bad pivot flag accepted");
+        free(fb);
+    }
+    dec.n_layers = 0;
+    CHECK(bk_ddim_decode_f32(&dec, z, x, M, N, S, temb, coef, NULL, path) == BK_ERR_ARG, "no trunk accepted");
+    for (li = 0; li < NL; ++li) {
+        for (i = 0; i < 16; ++i) free(vecs[li][i]);
+        for (i = 0; i < 6; ++i) tl_lin_free(&lins[li][i]);
+    }
+    free(freqs), free(w_in), free(b_in), free(w_h1), free(b_h1), free(g), free(lb), free(w_h2), free(b_h2);
+    free(z), free(temb), free(coef), free(x), free(xr), free(x1), free(xin), free(taps);
+    free(wt_in), free(wt_h1), free(wt_h2);
+}
+
 int main(void) {
     int path, tested = 0, trial;
     printf("compiled paths:");
@@ -796,6 +957,7 @@ int main(void) {
         for (trial = 0; trial < 25; ++trial) test_conv(path, trial % 5 == 4 ? 2 : 1);
         test_stream(path);
         for (trial = 0; trial < 12; ++trial) test_transformer(path), test_msmha(path), test_msgdc(path);
+        for (trial = 0; trial < 12; ++trial) test_decode(path);
         printf("path %-6s checked\n", bk_path_name(path));
     }
     CHECK(bk_resolve_path(99) == BK_ERR_ARG, "bad path id accepted");

@@ -1,0 +1,232 @@
+/* bk_decode.c - the students' whole DDIM decode in one call: pose embedding, input projection, the binary trunk
+ * (bk_transformer_f32), the real head and the DDIM update, for every step (math in bitkernels.h, bk_decoder).
+ *
+ * The real-valued GEMMs (all rows of a step at once) are plain C loops over weights stored input-major (row k = the
+ * outputs' weights of input k), so the inner loop runs over independent output channels (the compiler may vectorise
+ * it without reassociating a sum) and each output's sum runs in input order, accumulated in double and rounded once.
+ * Elementwise steps are one IEEE float32 operation each (built with -ffp-contract=off).
+ */
+#include "bk_internal.h"
+
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define BK_POSE 6
+
+/* out[r ldo + j] += sum_k in[r ldi + k] w_t[k n + j] (r < R, k < K, j < n): each output's sum in input order,
+ * accumulated in double (rounded to float once by the caller: closer to the exact sum than any float order, so within
+ * torch's own rounding of its GEMM). Tiles of 4 rows x 8 output columns keep their accumulators in registers over
+ * the whole sum; each weight is converted once per 4 rows. The same C body is compiled plain and, on x86, for AVX2
+ * (the avx2 / avx512 paths; no FMA: -ffp-contract=off keeps every multiply and add separately rounded, so all paths
+ * give the same bits). */
+#if defined(BK_X86) && defined(__GNUC__)
+typedef double bk_v4d __attribute__((vector_size(32)));
+typedef float bk_v4f __attribute__((vector_size(16)));
+static inline __attribute__((always_inline, target("avx2"))) bk_v4d bk_ld4(const float *p) {
+    bk_v4f v;
+    memcpy(&v, p, sizeof(v));
+    return __builtin_convertvector(v, bk_v4d);
+}
+static inline __attribute__((always_inline, target("avx2"))) bk_v4d bk_ld4d(const double *p) {
+    bk_v4d v;
+    memcpy(&v, p, sizeof(v));
+    return v;
+}
+/* 4 rows x 8 columns: 8 vector accumulators in registers over the whole sum (GCC / Clang vector extensions; the
+ * same elementwise double multiplies and adds as the scalar loop) */
+#define BK_TILE_4x8                                                                                                   \
+    for (; r0 + 4 <= R; r0 += 4) {                                                                                    \
+        double *o = out + r0 * ldo + j0;                                                                              \
+        const float *i0 = in + r0 * ldi;                                                                              \
+        bk_v4d c00 = bk_ld4d(o), c01 = bk_ld4d(o + 4), c10 = bk_ld4d(o + ldo), c11 = bk_ld4d(o + ldo + 4);            \
+        bk_v4d c20 = bk_ld4d(o + 2 * ldo), c21 = bk_ld4d(o + 2 * ldo + 4), c30 = bk_ld4d(o + 3 * ldo);                \
+        bk_v4d c31 = bk_ld4d(o + 3 * ldo + 4);                                                                        \
+        for (k = 0; k < K; ++k) {                                                                                     \
+            const float *wr = w_t + k * n + j0;                                                                       \
+            const bk_v4d w0 = bk_ld4(wr), w1 = bk_ld4(wr + 4);                                                        \
+            const double a0 = (double)i0[k], a1 = (double)i0[ldi + k], a2 = (double)i0[2 * ldi + k];                  \
+            const double a3 = (double)i0[3 * ldi + k];                                                                \
+            c00 += a0 * w0, c01 += a0 * w1, c10 += a1 * w0, c11 += a1 * w1;                                           \
+            c20 += a2 * w0, c21 += a2 * w1, c30 += a3 * w0, c31 += a3 * w1;                                           \
+        }                                                                                                             \
+        memcpy(o, &c00, 32), memcpy(o + 4, &c01, 32), memcpy(o + ldo, &c10, 32), memcpy(o + ldo + 4, &c11, 32);       \
+        memcpy(o + 2 * ldo, &c20, 32), memcpy(o + 2 * ldo + 4, &c21, 32), memcpy(o + 3 * ldo, &c30, 32);              \
+        memcpy(o + 3 * ldo + 4, &c31, 32);                                                                            \
+    }
+#endif
+#define BK_NO_TILE
+#define BK_GEMM_ACC_BODY(TILE)                                                                                        \
+    size_t j0, k, r0, r, j;                                                                                           \
+    for (j0 = 0; j0 < n; j0 += 8) {                                                                                   \
+        const size_t nb = n - j0 < 8 ? n - j0 : 8;                                                                    \
+        r0 = 0;                                                                                                       \
+        if (nb == 8) {                                                                                                \
+            TILE                                                                                                      \
+        }                                                                                                             \
+        for (r = r0; r < R; ++r) {                                                                                    \
+            double *o = out + r * ldo + j0;                                                                           \
+            for (k = 0; k < K; ++k) {                                                                                 \
+                const float *wr = w_t + k * n + j0;                                                                   \
+                const double a = (double)in[r * ldi + k];                                                             \
+                for (j = 0; j < nb; ++j) o[j] += a * (double)wr[j];                                                   \
+            }                                                                                                         \
+        }                                                                                                             \
+    }
+
+static void bk_gemm_acc_plain(const float *restrict in, size_t R, size_t ldi, size_t K, const float *restrict w_t,
+                              size_t n, double *restrict out, size_t ldo) {
+    BK_GEMM_ACC_BODY(BK_NO_TILE)
+}
+
+#if defined(BK_X86) && defined(__GNUC__)
+__attribute__((target("avx2"))) static void bk_gemm_acc_avx2(const float *restrict in, size_t R, size_t ldi, size_t K,
+                                                             const float *restrict w_t, size_t n, double *restrict out,
+                                                             size_t ldo) {
+    BK_GEMM_ACC_BODY(BK_TILE_4x8)
+}
+#endif
+
+static void bk_gemm_acc(const float *in, size_t R, size_t ldi, size_t K, const float *w_t, size_t n, double *out,
+                        size_t ldo, int path) {
+#if defined(BK_X86) && defined(__GNUC__)
+    if (path == BK_PATH_AVX2 || path == BK_PATH_AVX512) {
+        bk_gemm_acc_avx2(in, R, ldi, K, w_t, n, out, ldo);
+        return;
+    }
+#endif
+    (void)path;
+    bk_gemm_acc_plain(in, R, ldi, K, w_t, n, out, ldo);
+}
+
+static void bk_to_float(const double *restrict in, size_t n, float *restrict out) {
+    size_t j;
+    for (j = 0; j < n; ++j) out[j] = (float)in[j];
+}
+
+static void bk_from_float(const float *restrict in, size_t n, double *restrict out) {
+    size_t j;
+    for (j = 0; j < n; ++j) out[j] = (double)in[j];
+}
+
+static size_t bk_decoder_in_dim(const bk_decoder *dec) {
+    return BK_POSE * (2 * dec->n_freqs + 1) + dec->time_dim + dec->feat + (size_t)(dec->pivot_flag != 0);
+}
+
+static int bk_decoder_valid(const bk_decoder *dec) {
+    return dec && dec->layers && dec->n_layers >= 1 && dec->n_layers <= 256 && dec->d == dec->layers[0].d &&
+           dec->hidden > 0 && dec->freqs && dec->w_in_t && dec->b_in && dec->w_h1_t && dec->b_h1 && dec->ln_g &&
+           dec->ln_b && dec->w_h2_t && dec->b_h2;
+}
+
+int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
+                       const float *temb, const float *coef, float *taps, int path) {
+    const int p = bk_resolve_path(path);
+    size_t T, d, F, P, in_dim, hid, wide, s, r, i, k, f, tap_step;
+    float *mem, *h, *u, *y, *eps;
+    double *dmem, *base, *tpart, *acc;
+    int rc = BK_OK;
+    if (p < 0) return p;
+    if (!bk_decoder_valid(dec) || !x || (dec->feat && !z) || (S && (!coef || (dec->time_dim && !temb))))
+        return BK_ERR_ARG;
+    T = M * N, d = dec->d, F = dec->n_freqs, P = BK_POSE * (2 * F + 1), in_dim = bk_decoder_in_dim(dec);
+    hid = dec->hidden, wide = d > hid ? d : hid;
+    wide = wide > BK_POSE ? wide : BK_POSE; /* acc holds T rows of d, of hid, then of 6 values */
+    if (T == 0 || S == 0) return BK_OK;
+    tap_step = taps ? bk_tlayer_tap_floats(dec->layers, dec->n_layers, T) : 0;
+    mem = (float *)malloc((T * d + T * P + 2 * T * hid + T * BK_POSE) * sizeof(float));
+    dmem = (double *)malloc((T * d + d + T * wide) * sizeof(double));
+    if (!mem || !dmem) {
+        free(mem), free(dmem);
+        return BK_ERR_NOMEM;
+    }
+    h = mem, u = h + T * d, y = u + T * P, eps = y + 2 * T * hid;
+    base = dmem, tpart = base + T * d, acc = tpart + d;
+    /* the step-invariant part of the input projection: b_in + W_z z_r + W_flag flag_r */
+    for (r = 0; r < T; ++r) bk_from_float(dec->b_in, d, base + r * d);
+    bk_gemm_acc(z, T, dec->feat, dec->feat, dec->w_in_t + (P + dec->time_dim) * d, d, base, d, p);
+    if (dec->pivot_flag) {
+        const float flag = 1.0f;
+        for (r = 0; r < T; r += N) bk_gemm_acc(&flag, 1, 1, 1, dec->w_in_t + (in_dim - 1) * d, d, base + r * d, d, p);
+    }
+    for (s = 0; s < S && rc == BK_OK; ++s) {
+        const float *c = coef + 4 * s;
+        /* the time embedding's part (one row for all sequences: every row shares t_s) */
+        memset(tpart, 0, d * sizeof(double));
+        bk_gemm_acc(temb + s * dec->time_dim, 1, dec->time_dim, dec->time_dim, dec->w_in_t + P * d, d, tpart, d, p);
+        for (r = 0; r < T; ++r) { /* u = [sin e, cos e, x] of every row, e = x_k * freqs_f */
+            const float *xr = x + r * BK_POSE;
+            float *ur = u + r * P;
+            for (k = 0; k < BK_POSE; ++k)
+                for (f = 0; f < F; ++f) {
+                    const float e = xr[k] * dec->freqs[f];
+                    ur[k * F + f] = sinf(e);
+                    ur[BK_POSE * F + k * F + f] = cosf(e);
+                }
+            for (k = 0; k < BK_POSE; ++k) ur[2 * BK_POSE * F + k] = xr[k];
+            for (i = 0; i < d; ++i) acc[r * d + i] = base[r * d + i] + tpart[i];
+        }
+        bk_gemm_acc(u, T, P, P, dec->w_in_t, d, acc, d, p);
+        bk_to_float(acc, T * d, h);
+        rc = bk_transformer_f32(dec->layers, dec->n_layers, h, M, N, taps ? taps + s * tap_step : NULL, p);
+        if (rc != BK_OK) break;
+        /* the head: Linear -> LayerNorm -> ReLU -> Linear (6) */
+        for (r = 0; r < T; ++r) bk_from_float(dec->b_h1, hid, acc + r * hid);
+        bk_gemm_acc(h, T, d, d, dec->w_h1_t, hid, acc, hid, p);
+        bk_to_float(acc, T * hid, y);
+        for (r = 0; r < T; ++r) {
+            float *yr = y + T * hid + r * hid;
+            bk_layernorm_row(y + r * hid, hid, dec->ln_g, dec->ln_b, dec->ln_eps, yr);
+            for (i = 0; i < hid; ++i) yr[i] = yr[i] > 0.0f ? yr[i] : 0.0f;
+            bk_from_float(dec->b_h2, BK_POSE, acc + r * BK_POSE);
+        }
+        bk_gemm_acc(y + T * hid, T, hid, hid, dec->w_h2_t, BK_POSE, acc, BK_POSE, p);
+        bk_to_float(acc, T * BK_POSE, eps);
+        /* DDIM (eta = 0): x0 = (x - sqrt(1 - a_t) eps) / sqrt(a_t); then x = sqrt(a_n) x0 + sqrt(1 - a_n) eps */
+        for (i = 0; i < T * BK_POSE; ++i) {
+            const float x0 = (x[i] - c[0] * eps[i]) / c[1];
+            x[i] = s + 1 < S ? c[2] * x0 + c[3] * eps[i] : x0;
+        }
+    }
+    free(mem), free(dmem);
+    return rc;
+}
+
+static int bk_dec_floats(int64_t off, size_t len, size_t nf, const float *f, const float **out) {
+    if (off < 0 || (uint64_t)off > nf || len > nf - (size_t)off) return 0;
+    *out = f + off;
+    return 1;
+}
+
+int bk_decoder_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const bk_tlayer *layers,
+                          size_t n_layers, bk_decoder *out) {
+    const int64_t *t = table + 1;
+    const float *eps = NULL;
+    size_t d, F, td, feat, hid, in_dim;
+    int ok = 1;
+    if (!table || !f || !out || !layers || n_layers == 0 || n_table < 1 + BK_DEC_FIELDS ||
+        table[0] != BK_DEC_FIELDS)
+        return BK_ERR_ARG;
+    if (t[BK_DEC_D] <= 0 || t[BK_DEC_FEAT] < 0 || t[BK_DEC_NFREQ] < 0 || t[BK_DEC_NFREQ] > 64 || t[BK_DEC_TDIM] < 0 ||
+        t[BK_DEC_HID] <= 0 || (t[BK_DEC_PIVOT] != 0 && t[BK_DEC_PIVOT] != 1))
+        return BK_ERR_ARG;
+    memset(out, 0, sizeof(*out));
+    d = (size_t)t[BK_DEC_D], feat = (size_t)t[BK_DEC_FEAT], F = (size_t)t[BK_DEC_NFREQ];
+    td = (size_t)t[BK_DEC_TDIM], hid = (size_t)t[BK_DEC_HID];
+    out->layers = layers, out->n_layers = n_layers, out->d = d, out->feat = feat, out->n_freqs = F;
+    out->time_dim = td, out->hidden = hid, out->pivot_flag = (int)t[BK_DEC_PIVOT];
+    in_dim = bk_decoder_in_dim(out);
+    ok &= bk_dec_floats(t[BK_DEC_FREQS], F, nf, f, &out->freqs);
+    ok &= bk_dec_floats(t[BK_DEC_WIN], in_dim * d, nf, f, &out->w_in_t);
+    ok &= bk_dec_floats(t[BK_DEC_BIN], d, nf, f, &out->b_in);
+    ok &= bk_dec_floats(t[BK_DEC_WH1], d * hid, nf, f, &out->w_h1_t);
+    ok &= bk_dec_floats(t[BK_DEC_BH1], hid, nf, f, &out->b_h1);
+    ok &= bk_dec_floats(t[BK_DEC_LNG], hid, nf, f, &out->ln_g);
+    ok &= bk_dec_floats(t[BK_DEC_LNB], hid, nf, f, &out->ln_b);
+    ok &= bk_dec_floats(t[BK_DEC_LNEPS], 1, nf, f, &eps);
+    ok &= bk_dec_floats(t[BK_DEC_WH2], hid * BK_POSE, nf, f, &out->w_h2_t);
+    ok &= bk_dec_floats(t[BK_DEC_BH2], BK_POSE, nf, f, &out->b_h2);
+    if (!ok) return BK_ERR_ARG;
+    out->ln_eps = *eps;
+    return bk_decoder_valid(out) ? BK_OK : BK_ERR_ARG;
+}
