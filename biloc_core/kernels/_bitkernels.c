@@ -574,97 +574,58 @@ fail:
     return NULL;
 }
 
-/* msmha(x, B, table, f, w, taps, path): bk_msmha_f32 on x (B H W, d) float32 in place (bk_msmha_from_table) */
-static PyObject *py_msmha(PyObject *self, PyObject *args) {
-    PyObject *ox, *otab, *of, *ow, *otaps;
-    Py_ssize_t B;
-    int path, rc;
-    size_t n_blocks = 0, max_blocks;
-    bk_msmha *blocks = NULL;
-    bkbuf x, tab, f, w, taps;
-    (void)self;
-    if (!PyArg_ParseTuple(args, "OnOOOOi", &ox, &B, &otab, &of, &ow, &otaps, &path)) return NULL;
-    if (B < 0) return bk_raise(BK_ERR_ARG);
-    memset(&x, 0, sizeof(x)), memset(&tab, 0, sizeof(tab)), memset(&f, 0, sizeof(f)), memset(&w, 0, sizeof(w));
-    memset(&taps, 0, sizeof(taps));
-    if (bkbuf_get(otab, &tab, 0, 0, 16, "table") || bkbuf_get(of, &f, 0, 0, 0, "f") || bkbuf_get(ow, &w, 0, 0, 0, "w"))
-        goto fail;
-    max_blocks = (size_t)tab.view.len / 8 / BK_MS_FIELDS;
-    blocks = (bk_msmha *)malloc((max_blocks + 1) * sizeof(bk_msmha));
-    if (!blocks) {
-        PyErr_NoMemory();
-        goto fail;
-    }
-    rc = bk_msmha_from_table((const int64_t *)tab.view.buf, (size_t)tab.view.len / 8, (const float *)f.view.buf,
-                             (size_t)f.view.len / 4, (const uint64_t *)w.view.buf, (size_t)w.view.len / 8, blocks,
-                             max_blocks, &n_blocks);
-    if (rc) {
-        bk_raise(rc);
-        goto fail;
-    }
-    if (bkbuf_get(ox, &x, 1, 0, n_blocks ? 4 * (size_t)B * blocks[0].H * blocks[0].W * blocks[0].t.d : 0, "x") ||
-        bkbuf_get(otaps, &taps, 1, 1, 4 * bk_msmha_tap_floats(blocks, n_blocks, (size_t)B), "taps"))
-        goto fail;
-    Py_BEGIN_ALLOW_THREADS rc =
-        bk_msmha_f32(blocks, n_blocks, (float *)x.view.buf, (size_t)B, (float *)bkbuf_ptr(&taps), path);
-    Py_END_ALLOW_THREADS if (rc) {
-        bk_raise(rc);
-        goto fail;
-    }
-    free(blocks);
-    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
-    Py_RETURN_NONE;
-fail:
-    free(blocks);
-    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
-    return NULL;
+/* msmha(x, B, table, f, w, taps, path) / msgdc(...): bk_msmha_f32 / bk_msgdc_f32 on x (B H W, d) float32 in place,
+ * the blocks from their flat description (bk_msmha_from_table / bk_msgdc_from_table). One binding written once:
+ * NAME selects the C functions, TYPE the block struct, FIELDS its table width, DMEMBER the path to its width d. */
+#define STAGE_BINDING(NAME, TYPE, FIELDS, DMEMBER) \
+static PyObject *py_##NAME(PyObject *self, PyObject *args) {                                                           \
+    PyObject *ox, *otab, *of, *ow, *otaps;                                                                             \
+    Py_ssize_t B;                                                                                                      \
+    int path, rc;                                                                                                      \
+    size_t n_blocks = 0, max_blocks;                                                                                   \
+    TYPE *blocks = NULL;                                                                                               \
+    bkbuf x, tab, f, w, taps;                                                                                          \
+    (void)self;                                                                                                        \
+    if (!PyArg_ParseTuple(args, "OnOOOOi", &ox, &B, &otab, &of, &ow, &otaps, &path)) return NULL;                      \
+    if (B < 0) return bk_raise(BK_ERR_ARG);                                                                            \
+    memset(&x, 0, sizeof(x)), memset(&tab, 0, sizeof(tab)), memset(&f, 0, sizeof(f)), memset(&w, 0, sizeof(w));        \
+    memset(&taps, 0, sizeof(taps));                                                                                    \
+    if (bkbuf_get(otab, &tab, 0, 0, 16, "table") || bkbuf_get(of, &f, 0, 0, 0, "f") || bkbuf_get(ow, &w, 0, 0, 0, "w")) \
+        goto fail;                                                                                                     \
+    max_blocks = (size_t)tab.view.len / 8 / FIELDS;                                                                    \
+    blocks = (TYPE *)malloc((max_blocks + 1) * sizeof(TYPE));                                                          \
+    if (!blocks) {                                                                                                     \
+        PyErr_NoMemory();                                                                                              \
+        goto fail;                                                                                                     \
+    }                                                                                                                  \
+    rc = bk_##NAME##_from_table((const int64_t *)tab.view.buf, (size_t)tab.view.len / 8, (const float *)f.view.buf,    \
+                             (size_t)f.view.len / 4, (const uint64_t *)w.view.buf, (size_t)w.view.len / 8, blocks,     \
+                             max_blocks, &n_blocks);                                                                   \
+    if (rc) {                                                                                                          \
+        bk_raise(rc);                                                                                                  \
+        goto fail;                                                                                                     \
+    }                                                                                                                  \
+    if (bkbuf_get(ox, &x, 1, 0, n_blocks ? 4 * (size_t)B * blocks[0].H * blocks[0].W * blocks[0].DMEMBER : 0, "x") ||  \
+        bkbuf_get(otaps, &taps, 1, 1, 4 * bk_##NAME##_tap_floats(blocks, n_blocks, (size_t)B), "taps"))                \
+        goto fail;                                                                                                     \
+    Py_BEGIN_ALLOW_THREADS rc =                                                                                        \
+        bk_##NAME##_f32(blocks, n_blocks, (float *)x.view.buf, (size_t)B, (float *)bkbuf_ptr(&taps), path);            \
+    Py_END_ALLOW_THREADS if (rc) {                                                                                     \
+        bk_raise(rc);                                                                                                  \
+        goto fail;                                                                                                     \
+    }                                                                                                                  \
+    free(blocks);                                                                                                      \
+    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);                \
+    Py_RETURN_NONE;                                                                                                    \
+fail:                                                                                                                  \
+    free(blocks);                                                                                                      \
+    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);                \
+    return NULL;                                                                                                       \
 }
 
-/* msgdc(x, B, table, f, w, taps, path): bk_msgdc_f32 on x (B H W, d) float32 in place (bk_msgdc_from_table) */
-static PyObject *py_msgdc(PyObject *self, PyObject *args) {
-    PyObject *ox, *otab, *of, *ow, *otaps;
-    Py_ssize_t B;
-    int path, rc;
-    size_t n_blocks = 0, max_blocks;
-    bk_msgdc *blocks = NULL;
-    bkbuf x, tab, f, w, taps;
-    (void)self;
-    if (!PyArg_ParseTuple(args, "OnOOOOi", &ox, &B, &otab, &of, &ow, &otaps, &path)) return NULL;
-    if (B < 0) return bk_raise(BK_ERR_ARG);
-    memset(&x, 0, sizeof(x)), memset(&tab, 0, sizeof(tab)), memset(&f, 0, sizeof(f)), memset(&w, 0, sizeof(w));
-    memset(&taps, 0, sizeof(taps));
-    if (bkbuf_get(otab, &tab, 0, 0, 16, "table") || bkbuf_get(of, &f, 0, 0, 0, "f") || bkbuf_get(ow, &w, 0, 0, 0, "w"))
-        goto fail;
-    max_blocks = (size_t)tab.view.len / 8 / BK_GC_FIELDS;
-    blocks = (bk_msgdc *)malloc((max_blocks + 1) * sizeof(bk_msgdc));
-    if (!blocks) {
-        PyErr_NoMemory();
-        goto fail;
-    }
-    rc = bk_msgdc_from_table((const int64_t *)tab.view.buf, (size_t)tab.view.len / 8, (const float *)f.view.buf,
-                             (size_t)f.view.len / 4, (const uint64_t *)w.view.buf, (size_t)w.view.len / 8, blocks,
-                             max_blocks, &n_blocks);
-    if (rc) {
-        bk_raise(rc);
-        goto fail;
-    }
-    if (bkbuf_get(ox, &x, 1, 0, n_blocks ? 4 * (size_t)B * blocks[0].H * blocks[0].W * blocks[0].d : 0, "x") ||
-        bkbuf_get(otaps, &taps, 1, 1, 4 * bk_msgdc_tap_floats(blocks, n_blocks, (size_t)B), "taps"))
-        goto fail;
-    Py_BEGIN_ALLOW_THREADS rc =
-        bk_msgdc_f32(blocks, n_blocks, (float *)x.view.buf, (size_t)B, (float *)bkbuf_ptr(&taps), path);
-    Py_END_ALLOW_THREADS if (rc) {
-        bk_raise(rc);
-        goto fail;
-    }
-    free(blocks);
-    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
-    Py_RETURN_NONE;
-fail:
-    free(blocks);
-    bkbuf_release(&x), bkbuf_release(&tab), bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&taps);
-    return NULL;
-}
+STAGE_BINDING(msmha, bk_msmha, BK_MS_FIELDS, t.d)
+STAGE_BINDING(msgdc, bk_msgdc, BK_GC_FIELDS, d)
+#undef STAGE_BINDING
 
 /* ddim_decode(x, z, M, N, S, temb, coef, table, f, w, dtable, df, taps, path): bk_ddim_decode_f32 on x (M N, 6)
  * float32 in place (x_T in, x0 out), z (M N, feat), temb (S, time_dim), coef (S, 4); the trunk from the flat
