@@ -63,7 +63,6 @@ from biloc_core.binary.quantizers import (
 )
 from biloc_core.deploy.layers import FoldedBatchNorm, KernelAV, KernelConv2d, KernelLinear, KernelQK, _u64
 from biloc_core.diffusion import DiffusionSchedule, ddim_timesteps
-from biloc_core.errors import ConfigError
 from biloc_core.models.bhvit import MSGDC, MSMHA, MSGDCBlock, MSMHABlock, ShiftBranches
 from biloc_core.models.denoiser import POSE_DIM, HarmonicEmbedding, PoseDenoiser, TimeEmbedding
 from biloc_core.models.localizer import WINDOW, Localizer
@@ -661,23 +660,9 @@ class _FusedLocalizer(Localizer):
         ):
             return Localizer.decode_window(self, features, steps, k, generator, x_init)
         steps = self.ddim_steps if steps is None else int(steps)
-        k = self.hypotheses if k is None else int(k)
-        if features.ndim != 3 or features.shape[1] != WINDOW or features.shape[2] != self.feature_dim:
-            raise ConfigError(
-                f"expected window features (B, {WINDOW}, {self.feature_dim}), got {tuple(features.shape)}"
-            )
-        if k < 1:
-            raise ConfigError(f"hypotheses k must be >= 1, got {k}")
+        z, x = self.window_start(features, k, generator, x_init)
         ddim_timesteps(self.schedule.timesteps, steps)  # validates steps
-        b = features.shape[0]
-        z = features.repeat_interleave(k, dim=0)
-        if x_init is None:
-            x = torch.randn((b * k, WINDOW, POSE_DIM), generator=generator, dtype=features.dtype)
-        else:
-            if tuple(x_init.shape) != (b, k, WINDOW, POSE_DIM):
-                raise ConfigError(f"x_init must be {(b, k, WINDOW, POSE_DIM)}, got {tuple(x_init.shape)}")
-            x = x_init.reshape(b * k, WINDOW, POSE_DIM)
-        return dec(z, x, steps).reshape(b, k, WINDOW, POSE_DIM)
+        return dec(z, x, steps).reshape(features.shape[0], -1, WINDOW, POSE_DIM)
 
 
 def _decode_fusable(loc: nn.Module) -> bool:

@@ -67,6 +67,22 @@ class Localizer(nn.Module):
         the features' device), or from ``x_init`` (B, K, 3, 6) when given (e.g. an oracle test).
         """
         steps = self.ddim_steps if steps is None else int(steps)
+        z, x = self.window_start(features, k, generator, x_init)
+        x0 = self.schedule.ddim_sample(lambda xt, t: self.denoiser(xt, t, z), x, steps)
+        return x0.reshape(features.shape[0], -1, WINDOW, POSE_DIM)
+
+    def window_start(
+        self,
+        features: torch.Tensor,
+        k: int | None = None,
+        generator: torch.Generator | None = None,
+        x_init: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Checked inputs of a window decode: (z (B*K, 3, D) features repeated per hypothesis, x_T (B*K, 3, 6)).
+
+        x_T ~ N(0, I) drawn with ``generator`` on the features' device, or ``x_init`` (B, K, 3, 6) reshaped; every
+        decode (this module's and the deploy runtime's) starts here, so they draw the same x_T.
+        """
         k = self.hypotheses if k is None else int(k)
         if features.ndim != 3 or features.shape[1] != WINDOW or features.shape[2] != self.feature_dim:
             raise ConfigError(
@@ -84,8 +100,7 @@ class Localizer(nn.Module):
             if tuple(x_init.shape) != (b, k, WINDOW, POSE_DIM):
                 raise ConfigError(f"x_init must be {(b, k, WINDOW, POSE_DIM)}, got {tuple(x_init.shape)}")
             x = x_init.reshape(b * k, WINDOW, POSE_DIM)
-        x0 = self.schedule.ddim_sample(lambda xt, t: self.denoiser(xt, t, z), x, steps)
-        return x0.reshape(b, k, WINDOW, POSE_DIM)
+        return z, x
 
     def decode(
         self,
