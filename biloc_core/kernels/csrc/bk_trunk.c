@@ -520,6 +520,26 @@ static int bk_tl_floats(int64_t off, size_t len, const float *f, size_t nf, int 
     return 1;
 }
 
+/* one binary linear's BK_LIN_FIELDS values e -> *b for a K -> N layer (packed weights and every vector range
+ * checked); 1 on success */
+static int bk_linear_parse(const int64_t *e, size_t K, size_t N, const float *f, size_t nf, const uint64_t *w,
+                           size_t nw, bk_block_linear *b) {
+    const size_t nwords = bk_panel_words(N, bk_words(K));
+    int ok = 1;
+    b->N = N, b->K = K;
+    if (e[BK_LIN_W] < 0 || (uint64_t)e[BK_LIN_W] > nw || nwords > nw - (size_t)e[BK_LIN_W]) return 0;
+    b->w = w + e[BK_LIN_W];
+    ok &= bk_tl_floats(e[BK_LIN_OFFSET], K, f, nf, 1, &b->offset);
+    ok &= bk_tl_floats(e[BK_LIN_SCALE], N, f, nf, 0, &b->scale);
+    ok &= bk_tl_floats(e[BK_LIN_BIAS], N, f, nf, 1, &b->bias);
+    ok &= bk_tl_floats(e[BK_LIN_BNS], N, f, nf, 0, &b->bn_s);
+    ok &= bk_tl_floats(e[BK_LIN_BNT], N, f, nf, 0, &b->bn_t);
+    ok &= bk_tl_floats(e[BK_LIN_GAMMA], N, f, nf, 0, &b->gamma);
+    ok &= bk_tl_floats(e[BK_LIN_SLOPE], N, f, nf, 0, &b->slope);
+    ok &= bk_tl_floats(e[BK_LIN_ZETA], N, f, nf, 0, &b->zeta);
+    return ok;
+}
+
 /* one layer's BK_TL_FIELDS values -> *l (every range checked) */
 static int bk_tlayer_parse(const int64_t *t, const float *f, size_t nf, const uint64_t *w, size_t nw, bk_tlayer *l) {
     bk_block_linear *lin[6];
@@ -548,22 +568,8 @@ static int bk_tlayer_parse(const int64_t *t, const float *f, size_t nf, const ui
     ok &= bk_tl_floats(t[BK_TL_LSMS], d, f, nf, 1, &l->ls_mlp_s);
     ok &= bk_tl_floats(t[BK_TL_LSMM], d, f, nf, 1, &l->ls_mlp_m);
     lin[0] = &l->q, lin[1] = &l->k, lin[2] = &l->v, lin[3] = &l->o, lin[4] = &l->fc1, lin[5] = &l->fc2;
-    for (i = 0; i < 6 && ok; ++i) {
-        const int64_t *e = t + BK_TL_LIN + i * BK_LIN_FIELDS;
-        bk_block_linear *b = lin[i];
-        const size_t K = i == 5 ? F : d, N = i == 4 ? F : d, nwords = bk_panel_words(N, bk_words(K));
-        b->N = N, b->K = K;
-        if (e[BK_LIN_W] < 0 || (uint64_t)e[BK_LIN_W] > nw || nwords > nw - (size_t)e[BK_LIN_W]) return BK_ERR_ARG;
-        b->w = w + e[BK_LIN_W];
-        ok &= bk_tl_floats(e[BK_LIN_OFFSET], K, f, nf, 1, &b->offset);
-        ok &= bk_tl_floats(e[BK_LIN_SCALE], N, f, nf, 0, &b->scale);
-        ok &= bk_tl_floats(e[BK_LIN_BIAS], N, f, nf, 1, &b->bias);
-        ok &= bk_tl_floats(e[BK_LIN_BNS], N, f, nf, 0, &b->bn_s);
-        ok &= bk_tl_floats(e[BK_LIN_BNT], N, f, nf, 0, &b->bn_t);
-        ok &= bk_tl_floats(e[BK_LIN_GAMMA], N, f, nf, 0, &b->gamma);
-        ok &= bk_tl_floats(e[BK_LIN_SLOPE], N, f, nf, 0, &b->slope);
-        ok &= bk_tl_floats(e[BK_LIN_ZETA], N, f, nf, 0, &b->zeta);
-    }
+    for (i = 0; i < 6 && ok; ++i)
+        ok &= bk_linear_parse(t + BK_TL_LIN + i * BK_LIN_FIELDS, i == 5 ? F : d, i == 4 ? F : d, f, nf, w, nw, lin[i]);
     return ok && bk_tlayer_valid(l) ? BK_OK : BK_ERR_ARG;
 }
 
@@ -746,22 +752,8 @@ int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, si
             ok &= bk_tl_floats(t[BK_GC_SHIFT_B], d, f, nf, 0, &g->shift_b);
         }
         lin[0] = &g->fc1, lin[1] = &g->fc2;
-        for (i = 0; i < 2 && ok; ++i) {
-            const int64_t *e = t + BK_GC_FC1 + i * BK_LIN_FIELDS;
-            bk_block_linear *b = lin[i];
-            const size_t K = i ? F : d, N = i ? d : F, nwords = bk_panel_words(N, bk_words(K));
-            b->N = N, b->K = K;
-            if (e[BK_LIN_W] < 0 || (uint64_t)e[BK_LIN_W] > nw || nwords > nw - (size_t)e[BK_LIN_W]) return BK_ERR_ARG;
-            b->w = w + e[BK_LIN_W];
-            ok &= bk_tl_floats(e[BK_LIN_OFFSET], K, f, nf, 1, &b->offset);
-            ok &= bk_tl_floats(e[BK_LIN_SCALE], N, f, nf, 0, &b->scale);
-            ok &= bk_tl_floats(e[BK_LIN_BIAS], N, f, nf, 1, &b->bias);
-            ok &= bk_tl_floats(e[BK_LIN_BNS], N, f, nf, 0, &b->bn_s);
-            ok &= bk_tl_floats(e[BK_LIN_BNT], N, f, nf, 0, &b->bn_t);
-            ok &= bk_tl_floats(e[BK_LIN_GAMMA], N, f, nf, 0, &b->gamma);
-            ok &= bk_tl_floats(e[BK_LIN_SLOPE], N, f, nf, 0, &b->slope);
-            ok &= bk_tl_floats(e[BK_LIN_ZETA], N, f, nf, 0, &b->zeta);
-        }
+        for (i = 0; i < 2 && ok; ++i)
+            ok &= bk_linear_parse(t + BK_GC_FC1 + i * BK_LIN_FIELDS, i ? F : d, i ? d : F, f, nf, w, nw, lin[i]);
         for (i = 0; i < g->n_dil && ok; ++i) {
             const int64_t *e = t + BK_GC_CONV + i * BK_CV_FIELDS;
             const size_t nwords = bk_conv_weight_words(d, d / g->groups, 3, 3, g->groups);
