@@ -10,6 +10,29 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture
+def one_thread():
+    """One torch intra-op thread for the test, restored after: tiny models run faster without intra-op
+    synchronisation on a loaded 2-core machine, torch's float reductions are reproducible, and the node runs so."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
+def float64_default():
+    """float64 as torch's default dtype for exact comparisons; the previous default is restored after the test."""
+    import torch
+
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
+
+
 def _shared() -> Path:
     env = os.environ.get("BILOC_SHARED")
     for cand in ([Path(env)] if env else []) + [REPO.parent / "shared", REPO / "shared"]:

@@ -18,23 +18,7 @@ from biloc_core.binary.attention import (
 from biloc_core.binary.layers import BinaryMatmul, Matmul
 from biloc_core.errors import ConfigError
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread (the tiny models run slower with more on a shared 2-core machine); restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(autouse=True)
-def _float64():
-    """Exact comparisons in float64; the default dtype is restored after every test."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("one_thread", "float64_default")
 
 
 def np_sign(x: np.ndarray) -> np.ndarray:

@@ -23,14 +23,7 @@ from biloc_core.binary.layers import (
 )
 from biloc_core.errors import ConfigError
 
-
-@pytest.fixture(autouse=True)
-def _float64():
-    """Exact comparisons in float64; the default dtype is restored after every test."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64_default")
 
 
 def np_sign(x: np.ndarray) -> np.ndarray:

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from biloc_core.cli import main
 from biloc_core.config import RunConfig
@@ -16,14 +15,7 @@ from biloc_core.train import train
 
 from synthetic_drives import tiny_recipe, write_drive
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run faster on one thread (no intra-op synchronisation on a loaded 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_evaluate_cli_writes_tables_plots_and_predictions(tmp_path, capsys) -> None:

@@ -5,21 +5,13 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 import yaml
 
 from biloc_core.cli import main
 
 from synthetic_drives import tiny_recipe, write_drive
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models run faster on one thread (no intra-op synchronisation on a loaded 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_train_cli_runs_a_recipe_and_resumes(tmp_path, capsys) -> None:

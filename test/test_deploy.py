@@ -21,13 +21,7 @@ from biloc_core.projection import ProjectionConfig
 STUDENTS = ["reactnet-t", "binaryvit-t", "bhvit-t", "biloc-t"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One torch thread, as the node runs: torch's own float reductions are then reproducible."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _info(name: str) -> ModelInfo:

@@ -16,13 +16,7 @@ from biloc_core.errors import ConfigError, KernelError
 from biloc_core.models.denoiser import PoseDenoiser
 from biloc_core.models.localizer import Localizer
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.mark.parametrize("name", STUDENTS)

@@ -15,13 +15,7 @@ from biloc_core.errors import KernelError
 from biloc_core.models.bhvit import ShiftBranches
 from biloc_core.models.registry import build_model, get_config
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _torch_rprelu(y, gamma, slope, zeta, res=None, affine=None):

@@ -19,13 +19,7 @@ from biloc_core.errors import KernelError
 from biloc_core.models.bhvit import MSGDCBlock, MSMHABlock
 from biloc_core.models.registry import build_model, get_config
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _calls(model: torch.nn.Module, kinds: tuple[type, ...]) -> dict[str, int]:

@@ -9,7 +9,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
 import yaml
 
 from biloc_core.cli import main
@@ -260,14 +259,6 @@ def test_estimates_follow_epochs_frames_and_throughput(tmp_path) -> None:
 
 
 # --- a real tiny plan slice: train + evaluate through the library ---------------------------------------------------
-
-
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_real_teacher_run_is_trained_evaluated_and_then_skipped(tmp_path, one_thread) -> None:

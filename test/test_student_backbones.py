@@ -14,14 +14,7 @@ from biloc_core.models.binaryvit import BinaryViT, avg_pool_w_circular
 from biloc_core.models.reactnet_vit import ReActNetViT
 from biloc_core.models.students import STUDENT_KINDS, build_student_backbone
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread (the tiny models run slower with more on a shared 2-core machine); restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 SMALL: dict[str, dict] = {
