@@ -358,28 +358,10 @@ def binary_linear(
 
     ``out="float32"``: ``fl(fl((sign(x - offset) . sign(w)) * scale) + bias)``; ``"int32"``: the dot products;
     ``"bits"``: (M, words(N)) uint64 packed signs of the next layer ``(acc < thr) XOR flip``.
+    A one-shot :class:`LinearPlan` (the same checks and the same kernel call).
     """
-    x = np.asarray(x, dtype=np.float32)
-    if x.ndim != 2 or x.shape[1] != w.k:
-        raise KernelError(f"x: expected (M, {w.k}), found {x.shape}")
-    if not x.flags.c_contiguous:
-        x = np.ascontiguousarray(x)
-    m, n = x.shape[0], w.n
-    if out == "bits":
-        if thr is None:
-            raise KernelError("out='bits': expected thresholds thr (N,) int32, found None")
-        res, ldo = np.zeros((m, words(n)), dtype=np.uint64), words(n) * 8
-    elif out in ("float32", "int32"):
-        res, ldo = np.empty((m, n), dtype=np.float32 if out == "float32" else np.int32), n
-    else:
-        raise KernelError(f"out: expected one of {tuple(_OUT_KINDS)}, found {out!r}")
-    _run(
-        _bk.linear,
-        x, m, w.k, w.k, _vec(offset, w.k, "offset"), w.panels, n, _OUT_KINDS[out], _vec(scale, n, "scale"),
-        _vec(bias, n, "bias"), _vec(thr, n, "thr", np.int32), _vec(flip, n, "flip", np.uint8), res, ldo,
-        _pid(path), _threads(threads),
-    )  # fmt: skip
-    return res
+    plan = LinearPlan(w, scale=scale, bias=bias, offset=offset, out=out, thr=thr, flip=flip, threads=threads, path=path)
+    return plan(x)
 
 
 class LinearPlan:
