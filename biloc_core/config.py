@@ -55,12 +55,15 @@ class DataSection:
 
 @dataclass
 class ModelSection:
-    """Model preset (``biloc_core.models.registry``) and its overrides; decoder sampling settings."""
+    """Model preset (``biloc_core.models.registry``) and its overrides; decoder sampling settings: DDIM steps, K
+    hypotheses and ``x0_clip`` (c > 0 clamps each DDIM x0 estimate to c training standard deviations and valid
+    rotations; 0 = off, DiffLoc; :mod:`biloc_core.diffusion`)."""
 
     preset: str = "teacher-tiny"
     overrides: dict[str, Any] = field(default_factory=dict)
     ddim_steps: int = 10
     hypotheses: int = 1
+    x0_clip: float = 0.0
 
 
 @dataclass
@@ -77,6 +80,17 @@ class TrainSection:
         noise_scale: c >= 0 widens each window's training noise by a factor (1 + c u), u ~ U[0, 1) (the network
             predicts that noise; counters the 10-step DDIM chain's exposure bias, see ``Localizer.loss`` and
             test/test_models_overfit.py); 0 = DiffLoc's loss (default).
+        loss_weighting: "uniform" (DiffLoc) or "x0_floor": each sample's L1 terms weighted by
+            max(1, sqrt((1 - a_t) / a_t)), its x0-space error where the noise exceeds the signal (see
+            ``biloc_core.train.timestep_weights``).
+        noise_samples: S >= 1 (t, noise) draws per window per step, all on the same encoder pass (the decoder is
+            a small part of a step's cost, so S > 1 gives it S times the signal per step; DiffLoc: 1).
+        feature_standardisation: at the start of every epoch, set the decoder's feature standardisation to the
+            per-channel mean and std of the current encoder's (eval-mode) features of ``feature_stat_frames``
+            evenly spaced training frames: at epoch 0 as plain constants, later as a function-preserving
+            re-parameterisation (``PoseDenoiser.set_feature_standardisation``). Without it a fresh encoder's
+            nearly constant tokens are ignored by the decoder (docs/training.md). False = DiffLoc's plain input.
+        feature_stat_frames: frames encoded for those statistics (>= 2).
         bf16: bf16 autocast on CPU (see docs/BENCHMARKS.md for where it helps).
         seed: seeds model init, window order, augmentation and dropout.
         teacher: path of the teacher run directory or checkpoint (student stage with aux, or teacher features).
@@ -96,6 +110,10 @@ class TrainSection:
     min_lr_ratio: float = 0.0
     grad_clip: float = 1.0
     noise_scale: float = 0.0
+    noise_samples: int = 1
+    loss_weighting: str = "uniform"
+    feature_standardisation: bool = True
+    feature_stat_frames: int = 256
     bf16: bool = False
     seed: int = 0
     teacher: str | None = None
@@ -111,6 +129,12 @@ class TrainSection:
             raise ConfigError(f"train.epochs and train.batch_size must be >= 1; found {self.epochs}, {self.batch_size}")
         if self.lr <= 0:
             raise ConfigError(f"train.lr must be > 0; found {self.lr}")
+        if self.loss_weighting not in ("uniform", "x0_floor"):
+            raise ConfigError(f"train.loss_weighting must be 'uniform' or 'x0_floor'; found {self.loss_weighting!r}")
+        if self.noise_samples < 1:
+            raise ConfigError(f"train.noise_samples must be >= 1; found {self.noise_samples}")
+        if self.feature_stat_frames < 2:
+            raise ConfigError(f"train.feature_stat_frames must be >= 2; found {self.feature_stat_frames}")
 
 
 @dataclass

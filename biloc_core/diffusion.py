@@ -10,10 +10,17 @@ every step forms x0_hat = (x_t - sqrt(1 - a_t) eps_hat) / sqrt(a_t); it moves to
 x_next = sqrt(a_next) x0_hat + sqrt(1 - a_next) eps_hat and, at the last step, returns that step's x0_hat. DiffLoc's
 loop instead returns the previous step's x0_hat at its last step, which wastes one network call; here all S calls
 count. The K hypotheses of a window are sampled as one batch of B * K.
+
+``x0_clip`` = c > 0 (off by default, as in DiffLoc) clamps every step's x0_hat before it is used: the normalised
+translation to [-c, c] (c training standard deviations around the training poses' mean) and each log q component
+to [-pi/2, pi/2] (|log q| = arccos(q_w) <= pi/2 for q_w >= 0, so no valid rotation is cut). This is the
+``clip_denoised`` safeguard of DDPM samplers: an under-trained noise predictor amplified by 1 / sqrt(a_t) (12x at
+t = 99) otherwise sends the chain to poses hundreds of metres outside the map, from which it does not return.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -34,6 +41,7 @@ class DiffusionConfig:
     beta_end: float = 0.1
     ddim_steps: int = 10
     hypotheses: int = 1
+    x0_clip: float = 0.0
 
     def __post_init__(self) -> None:
         if self.timesteps < 1:
@@ -44,6 +52,8 @@ class DiffusionConfig:
             raise ConfigError(f"ddim_steps must be in [1, {self.timesteps}], got {self.ddim_steps}")
         if self.hypotheses < 1:
             raise ConfigError(f"hypotheses must be >= 1, got {self.hypotheses}")
+        if not (math.isfinite(float(self.x0_clip)) and float(self.x0_clip) >= 0):
+            raise ConfigError(f"x0_clip must be a finite number >= 0 (0 = off), got {self.x0_clip}")
 
     def to_dict(self) -> dict:
         return {
@@ -52,11 +62,23 @@ class DiffusionConfig:
             "beta_end": self.beta_end,
             "ddim_steps": self.ddim_steps,
             "hypotheses": self.hypotheses,
+            "x0_clip": self.x0_clip,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> DiffusionConfig:
         return cls(**d)
+
+
+def x0_bounds(clip: float) -> torch.Tensor | None:
+    """The (6,) clamp bounds of ``x0_clip`` = c (see the module docstring): [c, c, c, pi/2, pi/2, pi/2]; None for
+    c = 0 (off)."""
+    c = float(clip)
+    if not (math.isfinite(c) and c >= 0):
+        raise ConfigError(f"x0_clip must be a finite number >= 0 (0 = off), got {clip}")
+    if c == 0:
+        return None
+    return torch.tensor([c, c, c, math.pi / 2, math.pi / 2, math.pi / 2], dtype=torch.float32)
 
 
 def ddim_timesteps(timesteps: int, steps: int) -> list[int]:
@@ -97,11 +119,18 @@ class DiffusionSchedule(torch.nn.Module):
             self.sqrt_alpha_bar, t, x_t.ndim
         )
 
-    def ddim_sample(self, noise_fn: NoiseFn, x_init: torch.Tensor, steps: int) -> torch.Tensor:
+    def ddim_sample(
+        self, noise_fn: NoiseFn, x_init: torch.Tensor, steps: int, clip: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Deterministic DDIM (eta = 0) from x_init = x_T (M, N, 6); returns the final x0_hat (M, N, 6).
 
-        ``noise_fn`` is called exactly ``steps`` times; the last call's x0 estimate is the result.
+        ``noise_fn`` is called exactly ``steps`` times; the last call's x0 estimate is the result. ``clip``: None or
+        (6,) bounds b >= 0 (:func:`x0_bounds`): every x0 estimate is clamped to [-b, b] before it is used.
         """
+        lo = hi = None
+        if clip is not None:
+            hi = clip.to(device=x_init.device, dtype=x_init.dtype)
+            lo = -hi
         times = ddim_timesteps(self.timesteps, steps)
         x = x_init
         x0 = x_init
@@ -110,6 +139,8 @@ class DiffusionSchedule(torch.nn.Module):
             t = torch.full((m,), time, dtype=torch.long, device=x_init.device)
             eps = noise_fn(x, t)
             x0 = self.predict_x0(x, t, eps)
+            if hi is not None:
+                x0 = torch.clamp(x0, lo, hi)
             if i + 1 < len(times):
                 t_next = torch.full((m,), times[i + 1], dtype=torch.long, device=x_init.device)
                 x = self.q_sample(x0, t_next, eps)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from biloc_core.diffusion import x0_bounds
 from biloc_core.errors import ConfigError
 from biloc_core.geometry import (
     euler_from_quat,
@@ -334,6 +335,22 @@ def write_json(path: str | os.PathLike, obj: object) -> None:
         fh.write("\n")
 
 
+#: The feature-use control row: each window decoded from another window's features (:func:`shuffled_windows`).
+SHUFFLED_ROW = "control: model on shuffled features"
+
+
+def shuffled_windows(n: int, seed: int) -> np.ndarray:
+    """A fixed permutation of n windows (seeded) in which no window keeps its own place (for n >= 2): window i is
+    decoded from the features of window perm[i] in the feature-use control. A model that localises from the scan
+    does much worse on it; a model whose errors stay the same has only learned the pose prior."""
+    if n < 2:
+        return np.arange(n)
+    order = np.random.default_rng(seed).permutation(n)
+    perm = np.empty(n, np.int64)
+    perm[order] = np.roll(order, -1)  # one n-cycle through a random order: nobody keeps its own window
+    return perm
+
+
 def report(preds: Sequence[Predictions]) -> dict[str, dict]:
     """All result rows over a set of sequences: model K=1, K-mean, baselines, seen/novel splits.
 
@@ -346,6 +363,7 @@ def report(preds: Sequence[Predictions]) -> dict[str, dict]:
         "Scan Context retrieval": {},
         "model (K=1), seen": {},
         "model (K=1), novel": {},
+        SHUFFLED_ROW: {},
     }
     for p in preds:
         te, re = errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
@@ -360,6 +378,10 @@ def report(preds: Sequence[Predictions]) -> dict[str, dict]:
         if "t_retrieval" in p.extra:
             rows["Scan Context retrieval"][p.name] = summarize(
                 *errors(p.extra["t_retrieval"], p.extra["q_retrieval"], p.t_gt, p.q_gt)
+            )
+        if "t_shuffled" in p.extra:
+            rows[SHUFFLED_ROW][p.name] = summarize(
+                *errors(p.extra["t_shuffled"], p.extra["q_shuffled"], p.t_gt, p.q_gt)
             )
         if p.seen is not None:
             rows["model (K=1), seen"][p.name] = summarize(te[p.seen], re[p.seen])
@@ -387,6 +409,7 @@ def evaluate_model(
     train_bags: Sequence[str] | None = None,
     hypotheses: int | None = None,
     ddim_steps: int | None = None,
+    x0_clip: float | None = None,
     frame: str = "base_link",
     cache_dir: str | None = None,
     seen_radius_m: float = 5.0,
@@ -404,7 +427,8 @@ def evaluate_model(
         model_path: training checkpoint, run directory or exported model file.
         bags: test bags (one sequence each). train_bags: the training bags for the seen/novel split and the
             baselines (default: the bag paths recorded in the model, where they still exist; else no baselines).
-        hypotheses: K (default the model's); ddim_steps: DDIM steps (default the model's).
+        hypotheses: K (default the model's); ddim_steps: DDIM steps (default the model's); x0_clip: the DDIM x0
+            clamp (default the model's; 0 = off; :mod:`biloc_core.diffusion`).
         frame: the pose frame scored: "base_link" or "sensor" (composed with each bag's extrinsic).
         cache_dir: frame cache (default ``out_dir/cache``).
         progress: called with a short message per stage (the CLI prints it). device: "cpu", "cuda" or "auto".
@@ -427,6 +451,9 @@ def evaluate_model(
     model.to(dev)
     k = int(hypotheses or info.hypotheses)
     steps = int(ddim_steps or info.ddim_steps)
+    if x0_clip is not None:
+        x0_bounds(x0_clip)  # validates
+        model.x0_clip = float(x0_clip)
     model_frame = str(info.training_data.get("pose_frame", "base_link"))
     if frame not in ("base_link", "sensor"):
         raise ConfigError(f"frame must be 'base_link' or 'sensor'; found {frame!r}")
@@ -469,12 +496,24 @@ def evaluate_model(
         hyp = decode_windows(
             lambda f, kk, g: model.decode(f, steps=steps, k=kk, generator=g), feats, windows - lo, k, batch_size, seed
         )
+        # the control: every window decoded (K = 1) from ANOTHER window's features, so a model whose answers do not
+        # change has learned the pose prior and ignores the scan
+        perm = shuffled_windows(windows.shape[0], seed)
+        hyp_shuffled = decode_windows(
+            lambda f, kk, g: model.decode(f, steps=steps, k=kk, generator=g),
+            feats,
+            windows[perm] - lo,
+            1,
+            batch_size,
+            seed,
+        )
         t_hyp, q_hyp = model.denormalize_poses(hyp)  # (N, K, 3), (N, K, 4) in the model's frame
+        t_shuf, q_shuf = model.denormalize_poses(hyp_shuffled)
         newest = windows[:, -1]
         if model_frame != frame:
-            t_hyp, q_hyp = _convert_frame(
-                t_hyp, q_hyp, t_model_all[newest], q_model_all[newest], t_gt_all[newest], q_gt_all[newest]
-            )
+            conv = (t_model_all[newest], q_model_all[newest], t_gt_all[newest], q_gt_all[newest])
+            t_hyp, q_hyp = _convert_frame(t_hyp, q_hyp, *conv)
+            t_shuf, q_shuf = _convert_frame(t_shuf, q_shuf, *conv)
         p = Predictions(
             name=part.name,
             frame=newest - lo,
@@ -484,6 +523,7 @@ def evaluate_model(
             t_hyp=t_hyp,
             q_hyp=q_hyp,
         )
+        p.extra["t_shuffled"], p.extra["q_shuffled"] = t_shuf[:, 0], q_shuf[:, 0]
         if t_tr is not None and q_tr is not None and index is not None:
             tm, qm = mean_pose(t_tr, q_tr)
             p.extra["t_meanpose"] = np.tile(tm, (len(newest), 1))
@@ -506,6 +546,7 @@ def evaluate_model(
         "architecture": info.model.name,
         "hypotheses": k,
         "ddim_steps": steps,
+        "x0_clip": model.x0_clip,
         "frame": frame,
         "train_bags": list(train_bags or []),
         "seen_rule": {"radius_m": seen_radius_m, "heading_deg": seen_heading_deg},

@@ -64,7 +64,7 @@ class Profile:
 #: ~15 windows/s (bhvit-t, one thread) ~ 45 min + validation; the patch-stem teacher at ~10 min/epoch gets 8 epochs.
 PROFILES: dict[str, Profile] = {
     "tiny": Profile("tiny", student_epochs=2, teacher_epochs=2, max_steps_per_epoch=4),
-    "small": Profile("small", student_epochs=8, teacher_epochs=4),
+    "small": Profile("small", student_epochs=30, teacher_epochs=30, overrides=("train.batch_size=8",)),
     "standard": Profile("standard", student_epochs=20, teacher_epochs=8),
 }
 

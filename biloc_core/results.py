@@ -60,7 +60,8 @@ class SeqStats:
 
 
 def sequence_stats(pred: object, which: str = "model") -> SeqStats | None:
-    """Mean errors of the K = 1 answer (``which`` "model") or a stored baseline ("meanpose", "retrieval")."""
+    """Mean errors of the K = 1 answer (``which`` "model"), a stored baseline ("meanpose", "retrieval") or the
+    feature-use control ("shuffled": the model decoding each window from another window's features)."""
     from biloc_core.evaluate import errors
 
     if which == "model":
@@ -211,6 +212,7 @@ def build_results(
     by_method: dict[str, list[dict[str, SeqStats]]] = {}
     ablation: list[tuple[str, float, float, dict[str, SeqStats]]] = []
     baselines: dict[str, list[dict[str, SeqStats]]] = {}
+    controls: dict[str, list[dict[str, SeqStats]]] = {}
     plots: list[tuple[str, str, Path]] = []
     missing: list[str] = []
     sequences: set[str] = set()
@@ -226,7 +228,11 @@ def build_results(
             l1, l2 = _lambdas(exp, s["run"], s["overrides"])
             ablation.append((s["run"], l1, l2, stats))
         else:
-            by_method.setdefault(METHOD_LABELS.get(s["method"], s["method"]), []).append(stats)
+            label = METHOD_LABELS.get(s["method"], s["method"])
+            by_method.setdefault(label, []).append(stats)
+            shuffled = {n: sequence_stats(p, "shuffled") for n, p in preds.items()}
+            if all(v is not None for v in shuffled.values()):
+                controls.setdefault(f"{label}, shuffled features", []).append(shuffled)
         if s["run"] == "teacher" or not baselines:  # the teacher's (any run's until the teacher's is found)
             for which, label in (("meanpose", "mean training pose"), ("retrieval", "Scan Context retrieval")):
                 b = {n: sequence_stats(p, which) for n, p in preds.items()}
@@ -239,6 +245,7 @@ def build_results(
     seqs = sorted(sequences)
     acc = accuracy_table(by_method, seqs, digits)
     base = accuracy_table(baselines, seqs, digits)
+    ctrl = accuracy_table(controls, seqs, digits)
     if ablation:
         centre = load_run(exp / "eval" / "test" / "biloc_s0")
         if centre:
@@ -273,6 +280,13 @@ def build_results(
         "## Baselines (over the training drives)",
         "",
         markdown_accuracy(base, seqs, digits) if base else "No baseline poses stored in the predictions.\n",
+        "## Feature-use control",
+        "",
+        "Each model again, every test window decoded from ANOTHER window's features (a fixed derangement, "
+        "`biloc_core.evaluate.shuffled_windows`). A model that localises from the scan is much worse here than in "
+        "the accuracy table; one that is not has only learned the pose prior.",
+        "",
+        markdown_accuracy(ctrl, seqs, digits) if ctrl else "No control poses stored in the predictions.\n",
         "## Cost (Table 1 protocol, biloc_core.complexity)",
         "",
         markdown_costs(costs) if costs else "Not measured (`biloc experiment results --no-costs`).\n",
@@ -299,7 +313,14 @@ def build_results(
     text += ["## Deviations from the paper", "", *[f"- {d}" for d in DEVIATIONS], ""]
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text("\n".join(text))
-    return {"accuracy": acc, "baselines": base, "ablation": abl_rows, "sequences": seqs, "missing": missing}
+    return {
+        "accuracy": acc,
+        "baselines": base,
+        "controls": ctrl,
+        "ablation": abl_rows,
+        "sequences": seqs,
+        "missing": missing,
+    }
 
 
 def _lambdas(exp: Path, run: str, overrides: Sequence[str]) -> tuple[float, float]:

@@ -72,6 +72,7 @@ def model_config_from(cfg: RunConfig) -> ModelConfig:
     merged = _deep_merge(base, cfg.model.overrides)
     merged["diffusion"]["ddim_steps"] = cfg.model.ddim_steps
     merged["diffusion"]["hypotheses"] = cfg.model.hypotheses
+    merged["diffusion"]["x0_clip"] = cfg.model.x0_clip
     return ModelConfig.from_dict(merged)
 
 
@@ -301,25 +302,58 @@ class _GradGate(torch.autograd.Function):
 
 
 def window_noise(
-    seed: int, epoch: int, window_ids: np.ndarray, timesteps: int, noise_scale: float = 0.0
+    seed: int, epoch: int, window_ids: np.ndarray, timesteps: int, noise_scale: float = 0.0, samples: int = 1
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-window diffusion timestep (B,) int64 and noise (B, 3, 6), each from its own generator.
+    """Per-window diffusion timesteps (B * S,) int64 and noise (B * S, 3, 6), window-major, from one generator per
+    window: S = ``samples`` independent (t, noise) draws of each window (S = 1: the first draw alone).
 
-    Seeded by (seed, epoch, window id), so a window gets the same draw whatever batch or rank it lands in.
-    ``noise_scale`` = c > 0 multiplies a window's noise by (1 + c u), u ~ U[0, 1) from the same generator (drawn
-    after t and the noise, so c = 0 gives the same draws as before the option existed); see ``train.noise_scale``.
+    Seeded by (seed, epoch, window id), so a window gets the same draws whatever batch or rank it lands in.
+    ``noise_scale`` = c > 0 multiplies each draw's noise by (1 + c u), u ~ U[0, 1) from the same generator (drawn
+    after that draw's t and noise, so c = 0 gives the same draws as before the option existed); see
+    ``train.noise_scale``.
     """
     if noise_scale < 0:
         raise ConfigError(f"train.noise_scale must be >= 0, got {noise_scale}")
+    if samples < 1:
+        raise ConfigError(f"train.noise_samples must be >= 1, got {samples}")
     ts, noise = [], []
     for w in window_ids:
         g = torch.Generator().manual_seed(_mix(seed, epoch, int(w)))
-        ts.append(torch.randint(0, timesteps, (1,), generator=g))
-        n = torch.randn((1, WINDOW, POSE_DIM), generator=g)
-        if noise_scale > 0:
-            n = n * (1.0 + noise_scale * torch.rand((1,), generator=g))
-        noise.append(n)
+        for _ in range(samples):
+            ts.append(torch.randint(0, timesteps, (1,), generator=g))
+            n = torch.randn((1, WINDOW, POSE_DIM), generator=g)
+            if noise_scale > 0:
+                n = n * (1.0 + noise_scale * torch.rand((1,), generator=g))
+            noise.append(n)
     return torch.cat(ts), torch.cat(noise)
+
+
+@torch.no_grad()
+def refresh_feature_standardisation(
+    model: Localizer, cache: FrameCache, frames: np.ndarray, n_frames: int, batch_size: int, preserve: bool, dd: _Dist
+) -> float:
+    """Set the decoder's feature standardisation from the eval-mode features of up to ``n_frames`` evenly spaced
+    ``frames`` (global indices); returns the mean over channels of the raw per-channel std (logged: a falling value
+    shows the encoder's tokens collapsing). Rank 0 computes, the others receive (ranks keep equal weights)."""
+    from biloc_core.evaluate import encode_frames
+
+    device = next(model.parameters()).device
+    stats = torch.zeros(2, model.feature_dim, device=device)
+    if dd.main:
+        sel = frames[np.linspace(0, frames.size - 1, min(n_frames, frames.size)).round().astype(np.int64)]
+        was_training = model.training
+        model.eval()
+        f = encode_frames(
+            lambda x: model.encode(x.to(device)), lambda idx: cache.images(sel[idx]), sel.size, batch_size
+        )
+        model.train(was_training)
+        stats[0] = f.mean(dim=0)
+        stats[1] = f.std(dim=0)
+    if dd.world > 1:
+        dist.broadcast(stats, 0)
+    std = stats[1].clamp_min(max(float(stats[1].mean()) * 1e-3, 1e-8))  # a dead channel stays finite
+    model.denoiser.set_feature_standardisation(stats[0], std, preserve=preserve)
+    return float(stats[1].mean())
 
 
 def _mix(*vals: int) -> int:
@@ -327,20 +361,66 @@ def _mix(*vals: int) -> int:
     return int.from_bytes(h, "little") & ((1 << 63) - 1)
 
 
+#: ``train.loss_weighting`` values: DiffLoc's uniform weight, or the x0-space floor (see :func:`timestep_weights`).
+LOSS_WEIGHTINGS = ("uniform", "x0_floor")
+
+
+def timestep_weights(model: Localizer, t: torch.Tensor, weighting: str) -> torch.Tensor | None:
+    """Per-sample loss weights (M,) of timesteps t (M,), or None for "uniform" (DiffLoc).
+
+    "x0_floor": w_t = max(1, sqrt((1 - a_t) / a_t)). An L1 error of the predicted noise is an L1 error of the
+    implied x0 estimate divided by sqrt((1 - a_t) / a_t) (x0_hat = (x_t - sqrt(1 - a_t) eps_hat) / sqrt(a_t)), so
+    the uniform loss weighs the noisiest steps, where only the frame feature can tell where the pose is, ~13x less
+    than their x0 error (t = 99 of T = 100): a fresh decoder learns the pose prior from x_t and ignores the
+    feature. The floor keeps the uniform weight where the noise is below the signal (a_t >= 1/2) and weighs the
+    other steps by their x0-space error (at most 13.3 at t = 99; min-SNR weighting's counterpart for the noisy end).
+    """
+    if weighting == "uniform":
+        return None
+    if weighting != "x0_floor":
+        raise ConfigError(f"train.loss_weighting must be one of {LOSS_WEIGHTINGS}; found {weighting!r}")
+    a = model.schedule.alpha_bar[t]
+    return torch.sqrt((1.0 - a) / a).clamp_min(1.0)
+
+
 def localization_loss(
-    model: Localizer, feats: torch.Tensor, poses: torch.Tensor, t: torch.Tensor, noise: torch.Tensor
+    model: Localizer,
+    feats: torch.Tensor,
+    poses: torch.Tensor,
+    t: torch.Tensor,
+    noise: torch.Tensor,
+    weighting: str = "uniform",
 ) -> dict[str, torch.Tensor]:
     """DiffLoc's loss with given timesteps and noise (``Localizer.loss`` draws its own; the two agree, tested).
 
-    feats (B, 3, D), poses (B, 3, 6) normalised, t (B,) int64, noise (B, 3, 6).
+    feats (B, 3, D), poses (B, 3, 6) normalised, t (B * S,) int64, noise (B * S, 3, 6): S draws per window,
+    window-major (``window_noise``); every draw counts alike. ``weighting``: :data:`LOSS_WEIGHTINGS`
+    (:func:`timestep_weights`); "uniform" is DiffLoc's loss exactly, otherwise every sample's two L1 terms are
+    multiplied by its weight (the mean over samples is then a weighted sum divided by the sample count).
     """
+    s = t.shape[0] // max(feats.shape[0], 1)
+    if s < 1 or t.shape[0] != s * feats.shape[0] or noise.shape[0] != t.shape[0] or poses.shape[0] != feats.shape[0]:
+        raise ConfigError(
+            f"expected t and noise of B * S rows for B = {feats.shape[0]} windows; got {tuple(t.shape)}, "
+            f"{tuple(noise.shape)}, poses {tuple(poses.shape)}"
+        )
+    if s > 1:
+        feats, poses = feats.repeat_interleave(s, dim=0), poses.repeat_interleave(s, dim=0)
     x0 = poses.to(feats.dtype)
     eps_hat = model.denoiser(model.schedule.q_sample(x0, t, noise.to(x0.dtype)), t, feats)
     eps_hat = eps_hat.float()
     noise = noise.float()
-    noise_l1 = F.l1_loss(eps_hat, noise)
-    delta_l1 = F.l1_loss(eps_hat[:, 1:] - eps_hat[:, :-1], noise[:, 1:] - noise[:, :-1])
-    return {"loss": noise_l1 + delta_l1, "noise_l1": noise_l1, "delta_l1": delta_l1}
+    w = timestep_weights(model, t, weighting)
+    if w is None:
+        noise_l1 = F.l1_loss(eps_hat, noise)
+        delta_l1 = F.l1_loss(eps_hat[:, 1:] - eps_hat[:, :-1], noise[:, 1:] - noise[:, :-1])
+        return {"loss": noise_l1 + delta_l1, "noise_l1": noise_l1, "delta_l1": delta_l1}
+    per_noise = (eps_hat - noise).abs().mean(dim=(1, 2))
+    per_delta = ((eps_hat[:, 1:] - eps_hat[:, :-1]) - (noise[:, 1:] - noise[:, :-1])).abs().mean(dim=(1, 2))
+    w = w.to(per_noise)
+    loss = (w * (per_noise + per_delta)).mean()
+    # the unweighted terms are logged as before, so runs with and without weighting compare
+    return {"loss": loss, "noise_l1": per_noise.mean().detach(), "delta_l1": per_delta.mean().detach()}
 
 
 class TrainModule(nn.Module):
@@ -351,10 +431,11 @@ class TrainModule(nn.Module):
     (``grad_norms``), the auxiliary one after the gate (0 after the stop epoch).
     """
 
-    def __init__(self, model: Localizer, aux: AuxiliaryObjective | None = None) -> None:
+    def __init__(self, model: Localizer, aux: AuxiliaryObjective | None = None, weighting: str = "uniform") -> None:
         super().__init__()
         self.model = model
         self.aux = aux
+        self.weighting = weighting
         self.grad_norms: dict[str, torch.Tensor] = {}
 
     def forward(
@@ -370,14 +451,15 @@ class TrainModule(nn.Module):
         aux_gate: float = 1.0,
     ) -> dict[str, torch.Tensor]:
         """images (U, 5, H, W) distinct frames; inverse (B, 3) rows of ``images`` per window; poses (B, 3, 6);
-        t (B,), noise (B, 3, 6); z_star (U, Dt), t_frames (U, 3) metres, q_frames (U, 4) for the auxiliary terms."""
+        t (B * S,), noise (B * S, 3, 6) (S draws per window, see ``localization_loss``); z_star (U, Dt),
+        t_frames (U, 3) metres, q_frames (U, 4) for the auxiliary terms."""
         z = self.model.encode(images)  # (U, D)
         self.grad_norms = {}
         z_loc = z.view_as(z)
         if z_loc.requires_grad:
             z_loc.register_hook(self._recorder("loc"))
         feats = z_loc[inverse]  # (B, 3, D)
-        out = localization_loss(self.model, feats, poses, t, noise)
+        out = localization_loss(self.model, feats, poses, t, noise, self.weighting)
         if self.aux is not None and z_star is not None:
             z_aux = _GradGate.apply(z, float(aux_gate))
             if z_aux.requires_grad:
@@ -559,6 +641,7 @@ def train(
         if phase == "build" and dd.world > 1:
             dist.barrier()
     windows, _ = window_indices(cache)
+    windows_plain = window_indices(plain)[0]  # the real frames (statistics of the feature standardisation)
     if windows.shape[0] < tc.batch_size:
         raise CacheError(f"{windows.shape[0]} training windows; need at least batch_size = {tc.batch_size}")
     t_all, q_all = frame_poses(cache, cfg.data.pose_frame)
@@ -598,7 +681,7 @@ def train(
         )
     if aux is not None:
         aux.to(device)
-    module = TrainModule(model, aux)
+    module = TrainModule(model, aux, tc.loss_weighting)
     net: nn.Module = module
     if dd.world > 1:
         net = nn.parallel.DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
@@ -642,6 +725,11 @@ def train(
     for epoch in range(start_epoch, tc.epochs):
         if stop_after_epochs is not None and epochs_this_call >= stop_after_epochs:
             break
+        feature_std = None
+        if tc.feature_standardisation:
+            feature_std = refresh_feature_standardisation(
+                model, plain, np.unique(windows_plain), tc.feature_stat_frames, cfg.eval.batch_size, epoch > 0, dd
+            )
         module.train()
         sampler.set_epoch(epoch)
         order = np.fromiter(iter(sampler), dtype=np.int64)
@@ -656,7 +744,8 @@ def train(
             images = torch.from_numpy(cache.images(uniq)).to(device, non_blocking=True)
             inv = torch.from_numpy(inverse.reshape(frames.shape).astype(np.int64)).to(device)
             tt, noise = (
-                x.to(device) for x in window_noise(tc.seed, epoch, wid, model.schedule.timesteps, tc.noise_scale)
+                x.to(device)
+                for x in window_noise(tc.seed, epoch, wid, model.schedule.timesteps, tc.noise_scale, tc.noise_samples)
             )
             kwargs: dict[str, Any] = {}
             if tf is not None:
@@ -706,6 +795,8 @@ def train(
         ep.update({f"train_{k}": v / steps_per_epoch for k, v in sums.items() if k not in ("lr",)})
         ep["epoch_time_s"] = time.perf_counter() - t_epoch
         ep["lr"] = opt.param_groups[0]["lr"]
+        if feature_std is not None:
+            ep["feature_std"] = feature_std
         if val_cache is not None and tc.val_every and ((epoch + 1) % tc.val_every == 0 or epoch + 1 == tc.epochs):
             ep.update(validate(module.model, val_cache, cfg, tc.seed))
         improved = "val_mean_t_m" in ep and ep["val_mean_t_m"] < best

@@ -25,6 +25,12 @@
 #   --resume) - the experiment script sizes this; every run resumes after a kill.
 # - fp32: bf16 autocast is SLOWER on this CPU (no AVX-512 BF16 / AMX): 0.4-0.6x (docs/BENCHMARKS.md).
 # - validation on the two validation drives (another drive seed), never on the test drives.
+# - the decoder must be made to use the frame feature (docs/training.md, "Making the decoder use the scan"): the
+#   8-epoch pilot teacher of DiffLoc's plain recipe decoded the same poses from shuffled features as from the
+#   right ones, and its features retrieved no better than chance. So: feature_standardisation (the decoder sees
+#   per-channel standardised tokens), noise_samples: 8 (eight (t, noise) draws per window on one encoder pass: the
+#   decoder costs little next to the encoder), and x0_clip: 3 (DDIM's x0 estimates clamped to 3 training stds,
+#   so an undertrained decoder cannot send a pose kilometres off the map).
 name: simtown
 data:
   bags: [../data/simtown-standard/train_00, ../data/simtown-standard/train_01,
@@ -40,6 +46,7 @@ model:
     backbone: {kwargs: {stem: patch}}
   ddim_steps: 10
   hypotheses: 1
+  x0_clip: 3.0                       # DDIM x0 clamp (3 training stds; rotations kept valid): see below
 train:
   stage: teacher
   epochs: 20
@@ -49,6 +56,8 @@ train:
   weight_decay: 0.01
   binary_weight_decay: 0.0
   grad_clip: 1.0
+  noise_samples: 8                   # (t, noise) draws per window per encoder pass: see below
+  feature_standardisation: true
   bf16: false
   seed: 0
   val_every: 1

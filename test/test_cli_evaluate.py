@@ -9,9 +9,9 @@ import pytest
 
 from biloc_core.cli import main
 from biloc_core.config import RunConfig
-from biloc_core.evaluate import Predictions
+from biloc_core.evaluate import SHUFFLED_ROW, Predictions
 from biloc_core.geometry import rotation_error_deg, translation_error_m
-from biloc_core.train import train
+from biloc_core.train import load_model, train
 
 from synthetic_drives import tiny_recipe, write_drive
 
@@ -50,6 +50,7 @@ def test_evaluate_cli_writes_tables_plots_and_predictions(tmp_path, capsys) -> N
     res = json.loads((out / "results.json").read_text())
     assert res["info"]["train_bags"]  # recorded training bags were found and used
     assert {"model (K=1)", "model (K-mean)", "mean training pose", "Scan Context retrieval"} <= set(res["rows"])
+    assert SHUFFLED_ROW in res["rows"]  # the feature-use control
     p = Predictions.load_npz(out / "predictions" / "test_a.npz")
     assert p.t_hyp.shape[1:] == (3, 3) and p.q_hyp.shape[1:] == (3, 4)
     # the stored table is rebuilt exactly from the stored predictions
@@ -66,3 +67,14 @@ def test_evaluate_cli_writes_tables_plots_and_predictions(tmp_path, capsys) -> N
     assert (out / "plots" / "error_cdf.png").exists()
     assert (out / "predictions" / "far.csv").read_text().count("\n") == len(far.frame) + 1
     assert "Calibration" in (out / "results.md").read_text()
+
+    # --x0-clip overrides the model's clamp: every estimate lies within 0.05 training stds of the mean pose
+    clipped = tmp_path / "eval_clip"
+    argv = ["evaluate", "--model", str(tmp_path / "run"), "--bags", str(tmp_path / "test_a"), "--out", str(clipped)]
+    assert main([*argv, "--steps", "2", "--x0-clip", "0.05", "--cache-dir", str(tmp_path / "cache"), "--no-plots"]) == 0
+    assert json.loads((clipped / "results.json").read_text())["info"]["x0_clip"] == 0.05
+    _, info = load_model(str(tmp_path / "run"))
+    mean, std = np.asarray(info.pose_stats.mean), np.asarray(info.pose_stats.std)
+    pc = Predictions.load_npz(clipped / "predictions" / "test_a.npz")
+    assert np.all(np.abs(pc.t_hyp - mean) <= 0.05 * std + 1e-6)
+    assert not np.all(np.abs(p.t_hyp - mean) <= 0.05 * std + 1e-6)  # the unclamped run's estimates are not

@@ -102,7 +102,7 @@ def test_errors() -> None:
 
 
 @pytest.mark.parametrize("binary", [False, True])
-def test_folding_a_feature_standardisation_keeps_the_function(binary: bool) -> None:
+def test_feature_standardisation_set_refresh_and_fold(binary: bool) -> None:
     torch.manual_seed(3)
     d = PoseDenoiser(8, d_model=16, layers=1, heads=2, ffn_dim=32, binary=binary).eval()
     x, t, z = torch.randn(5, 3, 6), torch.randint(0, 100, (5,)), 0.1 * torch.randn(5, 3, 8) + 2.0
@@ -110,10 +110,31 @@ def test_folding_a_feature_standardisation_keeps_the_function(binary: bool) -> N
     n_params = sum(p.numel() for p in d.parameters())
     with torch.no_grad():
         ref = d(x, t, (z - mean) / std)
-        d.fold_feature_standardisation(mean, std)
+        d.set_feature_standardisation(mean, std, preserve=False)  # a fresh decoder now sees standardised z
+        torch.testing.assert_close(d(x, t, z), ref, rtol=1e-5, atol=1e-5)
+        # a refresh with other statistics keeps the function of raw z
+        d.set_feature_standardisation(mean + 0.3, 2.5 * std)
+        assert torch.allclose(d.feature_inv_std, 1.0 / (2.5 * std))
+        torch.testing.assert_close(d(x, t, z), ref, rtol=1e-4, atol=1e-4)
+        # folding gives the plain architecture (identity constants) computing the same function
+        d.fold_feature_standardisation()
+        assert bool((d.feature_mean == 0).all()) and bool((d.feature_inv_std == 1).all())
         torch.testing.assert_close(d(x, t, z), ref, rtol=1e-4, atol=1e-4)
     assert sum(p.numel() for p in d.parameters()) == n_params
     with pytest.raises(ConfigError, match="shape"):
-        d.fold_feature_standardisation(mean[:4], std)
+        d.set_feature_standardisation(mean[:4], std)
     with pytest.raises(ConfigError, match="positive"):
-        d.fold_feature_standardisation(mean, torch.zeros(8))
+        d.set_feature_standardisation(mean, torch.zeros(8))
+
+
+def test_a_state_dict_without_standardisation_buffers_loads_as_identity() -> None:
+    torch.manual_seed(4)
+    d = PoseDenoiser(8, d_model=16, layers=1, heads=2, ffn_dim=32).eval()
+    old = {k: v for k, v in d.state_dict().items() if not k.startswith("feature_")}
+    e = PoseDenoiser(8, d_model=16, layers=1, heads=2, ffn_dim=32).eval()
+    e.set_feature_standardisation(torch.ones(8), 2 * torch.ones(8), preserve=False)
+    e.load_state_dict(old)  # strict
+    assert bool((e.feature_mean == 0).all()) and bool((e.feature_inv_std == 1).all())
+    x, t, z = torch.randn(2, 3, 6), torch.randint(0, 100, (2,)), torch.randn(2, 3, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(e(x, t, z), d(x, t, z))

@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
-from test_deploy import STUDENTS, _briefly_trained, _rel
+from test_deploy import STUDENTS, _briefly_trained, _info, _rel
 from test_deploy_trunk import _calls, _decoder_variant
 
 from biloc_core import kernels as K
 from biloc_core.complexity import count_macs
-from biloc_core.deploy import binary_mac_share, decision_flips, to_deploy
+from biloc_core.deploy import binary_mac_share, decision_flips, export_deploy, load_deploy, to_deploy
 from biloc_core.deploy.fused import _FusedLocalizer, _KernelBlocks, _KernelDecode
 from biloc_core.errors import ConfigError, KernelError
 from biloc_core.models.denoiser import PoseDenoiser
 from biloc_core.models.localizer import Localizer
+from biloc_core.models.registry import build_model, get_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -170,3 +174,34 @@ def test_fuse_runtime_again_rebuilds_or_removes_the_decode_call() -> None:
         fuse_runtime(dm, decode=False)  # back to one trunk call per step
         assert type(dm) is Localizer and "kernel_decode" not in dm._modules
         assert _rel(before, dm.decode_window(window, steps=2, k=1, x_init=x_init)) <= 1e-5
+
+
+def test_x0_clip_and_feature_standardisation_carry_into_the_deploy_file(tmp_path) -> None:
+    model = _briefly_trained("biloc-t")
+    cfg = get_config("biloc-t")
+    cfg = replace(cfg, diffusion=replace(cfg.diffusion, x0_clip=0.4))  # tight: the clamp bites at every step
+    clipped = build_model(cfg).eval()
+    clipped.load_state_dict(model.state_dict())
+    assert clipped.x0_clip == 0.4
+    gen = torch.Generator().manual_seed(4)
+    mean, std = torch.randn(model.feature_dim, generator=gen), 0.5 + torch.rand(model.feature_dim, generator=gen)
+    clipped.denoiser.set_feature_standardisation(mean, std, preserve=False)
+    path = tmp_path / "biloc-t.deploy.safetensors"
+    export_deploy(clipped, replace(_info("biloc-t"), model=cfg), path)
+    dm, info = load_deploy(path)
+    assert info.model.diffusion.x0_clip == 0.4 and dm.x0_clip == 0.4
+    assert isinstance(dm.kernel_decode, _KernelDecode)  # folded standardisation: the whole decode stays in C
+    assert bool((dm.denoiser.feature_inv_std == 1).all())
+    window = 2.0 * torch.randn(2, 3, model.feature_dim, generator=gen) + mean
+    x_init = 3.0 * torch.randn(2, 2, 3, 6, generator=gen)
+    with torch.inference_mode():
+        one = [m.decode_window(window, steps=1, k=2, x_init=x_init) for m in (clipped, dm)]
+        three = [m.decode_window(window, steps=3, k=2, x_init=x_init) for m in (clipped, dm, model)]
+    assert _rel(one[0], one[1]) <= 1e-5 and _rel(three[0], three[1]) <= 1e-3  # 3 steps: as test_whole_decode_...
+    for out in (*one, three[0], three[1]):
+        assert float(out[..., :3].abs().max()) <= 0.4 + 1e-6 and float(out[..., 3:].abs().max()) <= math.pi / 2 + 1e-6
+    assert float(three[2][..., :3].abs().max()) > 0.4  # the unclipped model's estimate leaves those bounds
+    with pytest.raises(KernelError, match="clip"):
+        dm.kernel_decode.plan.run(*_plan_inputs(dm, 1, 2), clip=np.ones(5, np.float32))
+    with pytest.raises(ValueError, match="bitkernels"):  # a negative bound reaches the C core's check
+        dm.kernel_decode.plan.run(*_plan_inputs(dm, 1, 2), clip=-np.ones(6, np.float32))

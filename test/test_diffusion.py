@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
-from biloc_core.diffusion import DiffusionConfig, DiffusionSchedule, ddim_timesteps
+from biloc_core.diffusion import DiffusionConfig, DiffusionSchedule, ddim_timesteps, x0_bounds
 from biloc_core.errors import ConfigError
 
 
@@ -73,10 +75,44 @@ def test_ddim_uses_last_prediction() -> None:
     torch.testing.assert_close(out, torch.full_like(x, float(-(1 - a).sqrt() / a.sqrt())))
 
 
+def test_x0_clip_bounds_every_estimate_and_leaves_poses_inside_alone() -> None:
+    s = DiffusionSchedule()
+    bounds = x0_bounds(2.0)
+    assert bounds is not None and bounds.tolist() == pytest.approx(
+        [2.0, 2.0, 2.0, math.pi / 2, math.pi / 2, math.pi / 2]
+    )
+    assert x0_bounds(0.0) is None
+    with pytest.raises(ConfigError, match="x0_clip"):
+        x0_bounds(-1.0)
+    g = torch.Generator().manual_seed(1)
+    # the oracle of an x0 inside the bounds is unchanged by clipping
+    x0 = torch.rand(4, 3, 6, generator=g) * 2.0 - 1.0
+    eps = torch.randn(4, 3, 6, generator=g)
+    x_t = s.q_sample(x0, torch.full((4,), 99), eps)
+    out = s.ddim_sample(lambda x, t: eps, x_t, 10, bounds)
+    assert (out - x0).abs().max().item() < 1e-5
+    # a noise predictor that throws the estimate far away: every step's x0 is clamped, so the chain stays bounded
+    seen: list[torch.Tensor] = []
+
+    def wild(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        seen.append(x.clone())
+        return -50.0 * torch.ones_like(x)
+
+    out = s.ddim_sample(wild, x_t, 10, bounds)
+    torch.testing.assert_close(out, bounds.expand_as(out), atol=1e-4, rtol=0)  # the estimate sits on the bound
+    free = s.ddim_sample(lambda x, t: -50.0 * torch.ones_like(x), x_t, 10)
+    assert float(free.abs().max()) > 100.0  # without the clamp the same chain leaves the map
+    assert all(float(x.abs().max()) < 60.0 for x in seen)
+
+
 def test_config_validation_and_round_trip() -> None:
     c = DiffusionConfig(ddim_steps=15, hypotheses=4)
     assert DiffusionConfig.from_dict(c.to_dict()) == c
     with pytest.raises(ConfigError, match="ddim_steps"):
         DiffusionConfig(ddim_steps=101)
+    assert DiffusionConfig.from_dict({"timesteps": 100}).x0_clip == 0.0  # files from before the option: off
+    assert DiffusionConfig.from_dict(DiffusionConfig(x0_clip=3.0).to_dict()).x0_clip == 3.0
+    with pytest.raises(ConfigError, match="x0_clip"):
+        DiffusionConfig(x0_clip=float("nan"))
     with pytest.raises(ConfigError, match="betas"):
         DiffusionConfig(beta_start=0.2, beta_end=0.1)

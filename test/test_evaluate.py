@@ -11,12 +11,14 @@ from biloc_core.errors import ConfigError
 from biloc_core.evaluate import (
     CHI2_2DOF,
     CHI2_3DOF,
+    SHUFFLED_ROW,
     Predictions,
     calibration,
     markdown_table,
     quat_mean,
     report,
     seen_mask,
+    shuffled_windows,
     summarize,
     table,
 )
@@ -124,6 +126,19 @@ def test_predictions_round_trip_and_report(tmp_path) -> None:
     assert rows["model (K=1), novel"]["sequences"]["drive_a"]["n"] == 2
     assert "Scan Context retrieval" not in rows
     assert rows["mean training pose"]["average"]["mean_t_m"] == pytest.approx(np.linalg.norm(p.t_gt, axis=1).mean())
+    assert SHUFFLED_ROW not in rows
+    p.extra["t_shuffled"], p.extra["q_shuffled"] = p.t_gt + 7.0, p.q_gt
+    assert report([p])[SHUFFLED_ROW]["average"]["mean_t_m"] == pytest.approx(7.0 * math.sqrt(3))
+
+
+@pytest.mark.parametrize("n", [2, 3, 10, 101])
+def test_shuffled_windows_is_a_seeded_derangement(n: int) -> None:
+    for seed in range(5):
+        perm = shuffled_windows(n, seed)
+        assert sorted(perm.tolist()) == list(range(n)) and not np.any(perm == np.arange(n))
+        np.testing.assert_array_equal(perm, shuffled_windows(n, seed))
+    assert n < 10 or not np.array_equal(shuffled_windows(n, 0), shuffled_windows(n, 1))
+    assert shuffled_windows(1, 0).tolist() == [0]
 
 
 def test_frame_conversion_maps_base_poses_to_sensor_poses() -> None:

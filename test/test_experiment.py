@@ -304,6 +304,8 @@ def write_predictions(path: Path, name: str, t_err: np.ndarray, yaw_err_deg: np.
             "q_meanpose": q_gt.copy(),
             "t_retrieval": t_gt + np.array([4.0, 0.0, 0.0]),
             "q_retrieval": q_gt.copy(),
+            "t_shuffled": t_gt + np.array([0.0, 25.0, 0.0]),
+            "q_shuffled": q_gt.copy(),
         }
     p = Predictions(name, np.arange(n), np.arange(n, dtype=np.int64), t_gt, q_gt, t_hat[:, None], q_hat[:, None], extra)
     path.mkdir(parents=True, exist_ok=True)
@@ -344,6 +346,8 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     assert "ReActNet" not in acc and set(res["missing"]) == {"reactnet", "binaryvit"}
     assert res["baselines"]["mean training pose"]["average"]["t_m"] == pytest.approx(10.0)
     assert res["baselines"]["Scan Context retrieval"]["test_00"]["t_m"] == pytest.approx(4.0)
+    assert set(res["controls"]) == {"DiffLoc teacher (real-valued), shuffled features"}  # only its predictions have one
+    assert res["controls"]["DiffLoc teacher (real-valued), shuffled features"]["average"]["t_m"] == pytest.approx(25.0)
     abl = {a["run"]: a for a in res["ablation"]}
     assert abl["biloc_l1_0.4_l2_0.05"]["lambda1"] == 0.4 and abl["biloc_s0"]["lambda1"] == 0.8
     want = np.mean([truth["biloc_l1_0.4_l2_0.05"][s][0] for s in ("test_00", "test_01")])
@@ -356,6 +360,7 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     assert f"{m:.2f} ± {s:.2f} m" in text
     assert "| bhvit-t | 0.050 | 0.0020 | 0.200 | 0.0010 | 3.01 / 0.17 |" in text
     assert "No pilot result" in text
+    assert "## Feature-use control" in text and "25.00" in text
     assert "](../exp/eval/test/teacher/plots/trajectory_test_00.png)" in text
     assert "| biloc_l1_0.4_l2_0.05 | 0.4 | 0.05 |" in text
 

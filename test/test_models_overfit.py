@@ -150,9 +150,10 @@ def overfit(name: str, data: dict, recipe: Recipe | None = None, seed: int = 0) 
     """Train preset ``name`` on ``data`` (see :class:`Recipe`) and score it with :func:`position_error`.
 
     The decoder sees the frame features through a FIXED per-channel standardisation (z - mean) / std: constants
-    (no batch statistics), the 64 frames' feature mean and std, taken at the start of each phase below; the last
-    one is folded into the decoder's input projection at the end (``PoseDenoiser.fold_feature_standardisation``),
-    so the scored model is the plain architecture fed raw features.
+    (no batch statistics), the 64 frames' feature mean and std, set at the start of each phase below
+    (``PoseDenoiser.set_feature_standardisation(preserve=False)``); the last one is folded into the decoder's input
+    projection at the end (``PoseDenoiser.fold_feature_standardisation``), so the scored model is the plain
+    architecture fed raw features.
     1. ``encoder_updates`` times: encode the 64 frames with gradient (train mode), run ``inner`` decoder steps on
        those features accumulating the loss's gradient with respect to them, back-propagate its mean through the
        encoder (exact: the encoder is unchanged inside it).
@@ -187,12 +188,12 @@ def overfit(name: str, data: dict, recipe: Recipe | None = None, seed: int = 0) 
     def standardise_with(feats: torch.Tensor) -> None:
         f = feats.detach()
         stats[:] = [f.mean(dim=0), f.std(dim=0).clamp_min(1e-6)]
+        model.denoiser.set_feature_standardisation(*stats, preserve=False)
 
     def step(feats: torch.Tensor) -> None:
         model.denoiser.train()
-        mean, std = stats
         out = model.loss(
-            {"features": ((feats - mean) / std)[win], "poses": poses},
+            {"features": feats[win], "poses": poses},
             noise_samples=recipe.samples,
             generator=gen,
             timesteps=times,
@@ -224,7 +225,7 @@ def overfit(name: str, data: dict, recipe: Recipe | None = None, seed: int = 0) 
     standardise_with(fixed)
     while len(losses) < total:
         step(fixed)
-    model.denoiser.fold_feature_standardisation(*stats)
+    model.denoiser.fold_feature_standardisation()
     moved = max(float((p.detach() - b).abs().max()) for p, b in zip(model.backbone.parameters(), before, strict=True))
     err = position_error(model, data, fixed)
     return err, moved, float(np.mean(losses[:5])), time.perf_counter() - start

@@ -17,7 +17,14 @@ from biloc_core.config import RunConfig
 from biloc_core.errors import ConfigError
 from biloc_core.models.registry import build_model
 from biloc_core.objectives import AuxiliaryObjective
-from biloc_core.train import TrainModule, localization_loss, model_config_from, train, window_noise
+from biloc_core.train import (
+    TrainModule,
+    localization_loss,
+    model_config_from,
+    timestep_weights,
+    train,
+    window_noise,
+)
 
 from synthetic_drives import tiny_recipe, write_drive
 
@@ -71,6 +78,52 @@ def test_window_noise_depends_only_on_seed_epoch_and_window() -> None:
     assert t1[1] == t2[0] and torch.equal(n1[1], n2[0])
     t3, n3 = window_noise(0, 4, np.array([9]), 100)
     assert not torch.equal(n3[0], n2[0])
+
+
+def test_noise_samples_are_window_major_draws_whose_first_is_the_single_draw() -> None:
+    ids = np.array([4, 11, 7])
+    t1, n1 = window_noise(2, 1, ids, 100)
+    t3, n3 = window_noise(2, 1, ids, 100, samples=3)
+    assert t3.shape == (9,) and n3.shape == (9, 3, 6)
+    assert torch.equal(t3[::3], t1) and torch.equal(n3[::3], n1)  # S = 1 is the first of S draws
+    assert not torch.equal(n3[1::3], n3[::3])
+    # the loss over S draws is the mean of the per-draw losses (every draw counts alike)
+    torch.manual_seed(0)
+    model = build_model(model_config_from(RunConfig.from_dict(tiny_recipe(["unused"]))))
+    feats, poses = torch.randn(3, 3, model.feature_dim), torch.randn(3, 3, 6)
+    with torch.no_grad():
+        model.eval()
+        both = localization_loss(model, feats, poses, t3, n3)
+        parts = [localization_loss(model, feats, poses, t3[j::3], n3[j::3])["noise_l1"] for j in range(3)]
+    assert both["noise_l1"].item() == pytest.approx(float(torch.stack(parts).mean()), rel=1e-6)
+    with pytest.raises(ConfigError, match="noise_samples"):
+        window_noise(2, 1, ids, 100, samples=0)
+    with pytest.raises(ConfigError, match="B \\* S rows"):
+        localization_loss(model, feats, poses, t3[:4], n3[:4])
+
+
+def test_x0_floor_weighting_weighs_each_sample_by_its_x0_space_error() -> None:
+    model = build_model(model_config_from(RunConfig.from_dict(tiny_recipe(["unused"])))).eval()
+    t = torch.tensor([0, 9, 36, 37, 60, 99])
+    w = timestep_weights(model, t, "x0_floor")
+    betas = np.linspace(1e-4, 0.1, 100)
+    a = np.cumprod(1.0 - betas)[t.numpy()]
+    np.testing.assert_allclose(w.numpy(), np.maximum(1.0, np.sqrt((1 - a) / a)), rtol=1e-5)
+    assert w[:3].tolist() == [1.0, 1.0, 1.0] and float(w[3]) > 1.0 and 13.0 < float(w[-1]) < 13.6
+    assert timestep_weights(model, t, "uniform") is None
+    with pytest.raises(ConfigError, match="loss_weighting"):
+        timestep_weights(model, t, "snr")
+    torch.manual_seed(1)
+    feats, poses, noise = torch.randn(6, 3, model.feature_dim), torch.randn(6, 3, 6), torch.randn(6, 3, 6)
+    with torch.no_grad():
+        plain = localization_loss(model, feats, poses, t, noise)
+        weighted = localization_loss(model, feats, poses, t, noise, "x0_floor")
+        eps = model.denoiser(model.schedule.q_sample(poses, t, noise), t, feats)
+    per = (eps - noise).abs().mean(dim=(1, 2)) + (eps.diff(dim=1) - noise.diff(dim=1)).abs().mean(dim=(1, 2))
+    assert weighted["loss"].item() == pytest.approx(float((w * per).mean()), rel=1e-5)
+    assert weighted["noise_l1"].item() == pytest.approx(plain["noise_l1"].item(), rel=1e-6)  # logged unweighted
+    with pytest.raises(ConfigError, match="loss_weighting"):
+        RunConfig.from_dict(tiny_recipe(["unused"])).with_overrides(["train.loss_weighting=x0"])
 
 
 def test_noise_scale_widens_each_window_by_one_factor_in_one_to_one_plus_c() -> None:
@@ -311,6 +364,15 @@ def test_checkpoint_and_exported_model_file_load_the_same_model(drives, tmp_path
     g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
     torch.testing.assert_close(model.decode(feats, generator=g1), again.decode(feats, generator=g2))
     assert info2.pose_stats == info.pose_stats
+    # the decoder's feature standardisation was set from the fresh encoder's features (train.feature_standardisation)
+    epoch = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "epoch_time" in x]
+    assert epoch[0]["feature_std"] > 0
+    inv = again.denoiser.feature_inv_std
+    assert not bool((inv == 1).all()) and float(1.0 / inv.mean()) == pytest.approx(epoch[0]["feature_std"], rel=0.5)
+    cfg_off = cfg.with_overrides(["train.feature_standardisation=false"])
+    train(cfg_off, tmp_path / "run_off")
+    plain, _ = load_model(str(tmp_path / "run_off"))
+    assert bool((plain.denoiser.feature_inv_std == 1).all()) and bool((plain.denoiser.feature_mean == 0).all())
 
 
 def test_training_learns_the_poses_of_its_own_drive(tmp_path) -> None:

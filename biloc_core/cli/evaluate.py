@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("-k", "--hypotheses", type=int, default=None, help="K hypotheses per window (default: model's)")
     p.add_argument("--steps", type=int, default=None, help="DDIM steps (default: the model's)")
+    p.add_argument(
+        "--x0-clip", type=float, default=None, help="DDIM x0 clamp in training stds (default: the model's; 0 = off)"
+    )
     p.add_argument("--frame", choices=("base_link", "sensor"), default="base_link", help="pose frame scored")
     p.add_argument("--cache-dir", default=None, help="frame cache directory (default OUT/cache)")
     p.add_argument("--seen-radius", type=float, default=5.0, help="seen/novel radius in metres")
@@ -57,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         train_bags=args.train_bags,
         hypotheses=args.hypotheses,
         ddim_steps=args.steps,
+        x0_clip=args.x0_clip,
         frame=args.frame,
         cache_dir=args.cache_dir,
         seen_radius_m=args.seen_radius,

@@ -68,8 +68,10 @@ def to_deploy(
     :func:`~biloc_core.deploy.fused.fuse_runtime`; ``fuse=False`` keeps the unfused runtime (for comparisons);
     ``trunk=False`` fuses all but the whole-block C calls (the decoder trunk and BHViT's stages then run op by op,
     for comparisons); ``decode=False`` keeps one C trunk call per DDIM step instead of the whole decode as one C
-    call (for comparisons)."""
-    dm = fold_batchnorms(convert_binary_layers(copy.deepcopy(model).eval(), threads))
+    call (for comparisons). The decoder's feature standardisation is folded into its input projection first."""
+    dm = copy.deepcopy(model).eval()
+    dm.denoiser.fold_feature_standardisation()
+    dm = fold_batchnorms(convert_binary_layers(dm, threads))
     return fuse_runtime(dm, trunk=trunk, decode=decode) if fuse else dm  # type: ignore[return-value]
 
 

@@ -62,7 +62,7 @@ from biloc_core.binary.quantizers import (
     TwoBitAttentionQuantizer,
 )
 from biloc_core.deploy.layers import FoldedBatchNorm, KernelAV, KernelConv2d, KernelLinear, KernelQK, _u64
-from biloc_core.diffusion import DiffusionSchedule, ddim_timesteps
+from biloc_core.diffusion import DiffusionSchedule, ddim_timesteps, x0_bounds
 from biloc_core.models.bhvit import MSGDC, MSMHA, MSGDCBlock, MSMHABlock, ShiftBranches
 from biloc_core.models.denoiser import POSE_DIM, HarmonicEmbedding, PoseDenoiser, TimeEmbedding
 from biloc_core.models.localizer import WINDOW, Localizer
@@ -594,8 +594,9 @@ class _KernelDecode(nn.Module):
         self.taps: list[tuple[nn.Module, torch.Tensor]] = []
         self._steps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def binary_macs(self, z: torch.Tensor, _x: torch.Tensor | None = None, steps: int = 1) -> int:
-        """Binary MACs of one decode of z (M, N, D) over ``steps`` steps (the trunk's, every step)."""
+    def binary_macs(self, z: torch.Tensor, _x: torch.Tensor | None = None, steps: int = 1, _clip: float = 0.0) -> int:
+        """Binary MACs of one decode of z (M, N, D) over ``steps`` steps (the trunk's, every step); the arguments
+        are :meth:`forward`'s."""
         return self.plan.binary_macs(int(z.shape[0]), int(z.shape[1]), int(steps))
 
     def _schedule(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -621,15 +622,16 @@ class _KernelDecode(nn.Module):
             self._steps[steps] = got
         return got
 
-    def forward(self, z: torch.Tensor, x_t: torch.Tensor, steps: int) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, x_t: torch.Tensor, steps: int, clip: float = 0.0) -> torch.Tensor:
         temb, coef = self._schedule(int(steps))
+        bounds = x0_bounds(clip)
         zz = z.detach().to(torch.float32).contiguous()
         x = x_t.detach().to(torch.float32, copy=True).contiguous()
         m, n = x.shape[:2]
         sizes = self.plan.tap_sizes(m, n) if self.record_taps else []
         step_floats = sum(map(sum, sizes))
         taps = np.empty(int(steps) * step_floats, np.float32) if self.record_taps else None
-        self.plan.run(zz.numpy(), x.numpy(), temb, coef, taps)
+        self.plan.run(zz.numpy(), x.numpy(), temb, coef, taps, clip=None if bounds is None else bounds.numpy())
         if taps is not None:
             trunk = self.__dict__["_refs"][2]
             t = torch.from_numpy(taps)
@@ -662,12 +664,13 @@ class _FusedLocalizer(Localizer):
         steps = self.ddim_steps if steps is None else int(steps)
         z, x = self.window_start(features, k, generator, x_init)
         ddim_timesteps(self.schedule.timesteps, steps)  # validates steps
-        return dec(z, x, steps).reshape(features.shape[0], -1, WINDOW, POSE_DIM)
+        return dec(z, x, steps, self.x0_clip).reshape(features.shape[0], -1, WINDOW, POSE_DIM)
 
 
 def _decode_fusable(loc: nn.Module) -> bool:
     """A localizer whose whole decode the C core runs: a binary trunk in one C call, the denoiser's standard
-    embeddings / input projection / head, the standard schedule."""
+    embeddings / input projection / head with its feature standardisation folded (identity), the standard
+    schedule."""
     if type(loc) not in (Localizer, _FusedLocalizer) or type(loc.schedule) is not DiffusionSchedule:
         return False
     den = loc.denoiser
@@ -680,6 +683,8 @@ def _decode_fusable(loc: nn.Module) -> bool:
         and type(den.time_embed) is _CachedTimeEmbedding
         and type(den.input_proj) is nn.Linear
         and den.input_proj.bias is not None
+        and bool((den.feature_mean == 0).all())
+        and bool((den.feature_inv_std == 1).all())
         and type(head) is nn.Sequential
         and [type(m) for m in head] == [nn.Linear, nn.LayerNorm, nn.ReLU, nn.Linear]
         and all(m.bias is not None for m in (head[0], head[3]))

@@ -729,11 +729,13 @@ class DecoderPlan:
         coef: np.ndarray,
         taps: np.ndarray | None = None,
         *,
+        clip: np.ndarray | None = None,
         path: str | None = None,
     ) -> np.ndarray:
         """z (M, N, feat) and x (M, N, 6) C-contiguous float32 (x_T; IN PLACE -> the final x0), temb (S, time_dim)
         the time embeddings of the S timesteps, coef (S, 4) [sqrt(1 - a_t), sqrt(a_t), sqrt(a_next), sqrt(1 -
-        a_next)] per step (the last row's next values unused). ``taps``: None or S * sum(tap_sizes) float32."""
+        a_next)] per step (the last row's next values unused). ``taps``: None or S * sum(tap_sizes) float32.
+        ``clip``: None or (6,) float32 bounds >= 0 that every step's x0 estimate is clamped to (``x0_clip``)."""
         for name, a, nd in (("z", z, 3), ("x", x, 3), ("temb", temb, 2), ("coef", coef, 2)):
             if type(a) is not np.ndarray or a.dtype != np.float32 or not a.flags.c_contiguous or a.ndim != nd:
                 raise KernelError(f"decoder: expected a C-contiguous {nd}-D float32 {name}, found {np.shape(a)}")
@@ -743,9 +745,12 @@ class DecoderPlan:
             raise KernelError(f"decoder: expected x ({m}, {n}, 6) and z ({m}, {n}, {self.feat}), found {z.shape}")
         if temb.shape != (s, self.time_dim) or coef.shape != (s, 4):
             raise KernelError(f"decoder: expected temb ({s}, {self.time_dim}) and coef ({s}, 4), found {coef.shape}")
+        if clip is not None and (type(clip) is not np.ndarray or clip.dtype != np.float32 or clip.shape != (POSE_DIM,)):
+            raise KernelError(f"decoder: clip must be None or a ({POSE_DIM},) float32 array, found {np.shape(clip)}")
         t = self.trunk
         pid = t.path_id if path is None else _pid(path)
-        _run(_bk.ddim_decode, x, z, m, n, s, temb, coef, t._table, t._f, t._w, self._table, self._f, taps, pid)
+        cl = None if clip is None else np.ascontiguousarray(clip)
+        _run(_bk.ddim_decode, x, z, m, n, s, temb, coef, cl, t._table, t._f, t._w, self._table, self._f, taps, pid)
         return x
 
 

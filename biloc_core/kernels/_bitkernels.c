@@ -627,28 +627,29 @@ STAGE_BINDING(msmha, bk_msmha, BK_MS_FIELDS, t.d)
 STAGE_BINDING(msgdc, bk_msgdc, BK_GC_FIELDS, d)
 #undef STAGE_BINDING
 
-/* ddim_decode(x, z, M, N, S, temb, coef, table, f, w, dtable, df, taps, path): bk_ddim_decode_f32 on x (M N, 6)
- * float32 in place (x_T in, x0 out), z (M N, feat), temb (S, time_dim), coef (S, 4); the trunk from the flat
+/* ddim_decode(x, z, M, N, S, temb, coef, clip, table, f, w, dtable, df, taps, path): bk_ddim_decode_f32 on x
+ * (M N, 6) float32 in place (x_T in, x0 out), z (M N, feat), temb (S, time_dim), coef (S, 4), clip None or 6
+ * float32 bounds; the trunk from the flat
  * description of bk_tlayers_from_table, the real parts from bk_decoder_from_table (dtable int64, df float32);
  * taps None or S bk_tlayer_tap_floats values */
 static PyObject *py_ddim_decode(PyObject *self, PyObject *args) {
-    PyObject *ox, *oz, *otemb, *ocoef, *otab, *of, *ow, *odtab, *odf, *otaps;
+    PyObject *ox, *oz, *otemb, *ocoef, *oclip, *otab, *of, *ow, *odtab, *odf, *otaps;
     Py_ssize_t M, N, S;
     int path, rc;
     size_t n_layers = 0, max_layers, T;
     bk_tlayer *layers = NULL;
     bk_decoder dec;
-    bkbuf x, z, temb, coef, tab, f, w, dtab, df, taps;
+    bkbuf x, z, temb, coef, clip, tab, f, w, dtab, df, taps;
     (void)self;
-    if (!PyArg_ParseTuple(args, "OOnnnOOOOOOOOi", &ox, &oz, &M, &N, &S, &otemb, &ocoef, &otab, &of, &ow, &odtab, &odf,
-                          &otaps, &path))
+    if (!PyArg_ParseTuple(args, "OOnnnOOOOOOOOOi", &ox, &oz, &M, &N, &S, &otemb, &ocoef, &oclip, &otab, &of, &ow,
+                          &odtab, &odf, &otaps, &path))
         return NULL;
     if (M < 0 || N < 1 || S < 0) return bk_raise(BK_ERR_ARG);
     T = (size_t)(M * N);
     memset(&x, 0, sizeof(x)), memset(&z, 0, sizeof(z)), memset(&temb, 0, sizeof(temb));
     memset(&coef, 0, sizeof(coef)), memset(&tab, 0, sizeof(tab)), memset(&f, 0, sizeof(f));
     memset(&w, 0, sizeof(w)), memset(&dtab, 0, sizeof(dtab)), memset(&df, 0, sizeof(df));
-    memset(&taps, 0, sizeof(taps));
+    memset(&taps, 0, sizeof(taps)), memset(&clip, 0, sizeof(clip));
     if (bkbuf_get(otab, &tab, 0, 0, 16, "table") || bkbuf_get(of, &f, 0, 0, 0, "f") ||
         bkbuf_get(ow, &w, 0, 0, 0, "w") || bkbuf_get(odtab, &dtab, 0, 0, 8, "dtable") ||
         bkbuf_get(odf, &df, 0, 0, 0, "df"))
@@ -671,12 +672,13 @@ static PyObject *py_ddim_decode(PyObject *self, PyObject *args) {
     }
     if (bkbuf_get(ox, &x, 1, 0, 4 * T * 6, "x") || bkbuf_get(oz, &z, 0, 0, 4 * T * dec.feat, "z") ||
         bkbuf_get(otemb, &temb, 0, 0, 4 * (size_t)S * dec.time_dim, "temb") ||
-        bkbuf_get(ocoef, &coef, 0, 0, 4 * (size_t)S * 4, "coef") ||
+        bkbuf_get(ocoef, &coef, 0, 0, 4 * (size_t)S * 4, "coef") || bkbuf_get(oclip, &clip, 0, 1, 4 * 6, "clip") ||
         bkbuf_get(otaps, &taps, 1, 1, 4 * (size_t)S * bk_tlayer_tap_floats(layers, n_layers, T), "taps"))
         goto fail;
     Py_BEGIN_ALLOW_THREADS rc = bk_ddim_decode_f32(&dec, (const float *)z.view.buf, (float *)x.view.buf, (size_t)M,
                                                    (size_t)N, (size_t)S, (const float *)temb.view.buf,
-                                                   (const float *)coef.view.buf, (float *)bkbuf_ptr(&taps), path);
+                                                   (const float *)coef.view.buf, (const float *)bkbuf_ptr(&clip),
+                                                   (float *)bkbuf_ptr(&taps), path);
     Py_END_ALLOW_THREADS if (rc) {
         bk_raise(rc);
         goto fail;
@@ -684,11 +686,13 @@ static PyObject *py_ddim_decode(PyObject *self, PyObject *args) {
     free(layers);
     bkbuf_release(&x), bkbuf_release(&z), bkbuf_release(&temb), bkbuf_release(&coef), bkbuf_release(&tab);
     bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&dtab), bkbuf_release(&df), bkbuf_release(&taps);
+    bkbuf_release(&clip);
     Py_RETURN_NONE;
 fail:
     free(layers);
     bkbuf_release(&x), bkbuf_release(&z), bkbuf_release(&temb), bkbuf_release(&coef), bkbuf_release(&tab);
     bkbuf_release(&f), bkbuf_release(&w), bkbuf_release(&dtab), bkbuf_release(&df), bkbuf_release(&taps);
+    bkbuf_release(&clip);
     return NULL;
 }
 

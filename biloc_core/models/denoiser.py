@@ -13,6 +13,13 @@ Per frame (DiffLoc ``models/denoiser.py``, PoseDiffusion ``util/embedding.py``):
 fully binary layer of ``biloc_core.binary`` (binary linear layers and binary attention), while the input projection
 of the [pose, time, feature, flag] vector and the output head stay real, as BNNs keep their first and last layers
 (the sign of a harmonic embedding would erase the pose). The time embedding MLP is real as well.
+
+Feature standardisation: the feature enters as (z - feature_mean) * feature_inv_std, two (D,) constant buffers
+(identity by default; not parameters). Training sets them from the training frames' feature statistics
+(``train.feature_standardisation``): a fresh encoder's frame tokens differ little between frames (per-channel std
+~0.05 against a mean magnitude ~0.3), so without it the decoder learns the pose prior from x_t and ignores the
+feature, and the encoder gets no place signal (docs/training.md). :meth:`PoseDenoiser.fold_feature_standardisation`
+folds them into ``input_proj`` (the deploy runtime does, so its kernels see the plain architecture).
 """
 
 from __future__ import annotations
@@ -161,29 +168,63 @@ class PoseDenoiser(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(d_model, head_hidden), nn.LayerNorm(head_hidden), nn.ReLU(), nn.Linear(head_hidden, POSE_DIM)
         )
+        self.register_buffer("feature_mean", torch.zeros(feature_dim))
+        self.register_buffer("feature_inv_std", torch.ones(feature_dim))
 
-    def fold_feature_standardisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
-        """Fold a fixed per-channel feature standardisation into ``input_proj`` (in place, exact up to rounding).
+    def _feature_columns(self) -> slice:
+        start = self.pose_embed.out_dim(POSE_DIM) + self.time_embed.out_dim
+        return slice(start, start + self.feature_dim)
 
-        A denoiser trained on ``(z - mean) / std`` (mean, std (D,) constants, e.g. the training frames' feature
-        statistics, a reparameterisation that keeps the decoder's input well scaled while the encoder is young)
-        afterwards computes the same function of the raw z: the feature columns W_z of ``input_proj`` become
-        W_z / std and its bias b - (W_z / std) mean. No parameter, buffer or operation is added, so model files and
-        the deploy runtime see the unchanged architecture.
-        """
+    def _check_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         if mean.shape != (self.feature_dim,) or std.shape != (self.feature_dim,):
             raise ConfigError(
                 f"expected feature mean and std of shape ({self.feature_dim},), got {tuple(mean.shape)}, "
                 f"{tuple(std.shape)}"
             )
-        if not bool((std > 0).all()):
-            raise ConfigError("feature std must be positive in every channel")
-        start = self.pose_embed.out_dim(POSE_DIM) + self.time_embed.out_dim
-        cols = slice(start, start + self.feature_dim)
-        with torch.no_grad():
-            w = self.input_proj.weight[:, cols] / std.to(self.input_proj.weight)
-            self.input_proj.weight[:, cols] = w
-            self.input_proj.bias -= w @ mean.to(w)
+        if not bool(torch.isfinite(mean).all()) or not bool((std > 0).all()) or not bool(torch.isfinite(std).all()):
+            raise ConfigError("feature mean must be finite and feature std positive and finite in every channel")
+
+    @torch.no_grad()
+    def set_feature_standardisation(self, mean: torch.Tensor, std: torch.Tensor, preserve: bool = True) -> None:
+        """Make the decoder see (z - mean) / std (mean, std (D,): e.g. the training frames' feature statistics).
+
+        ``preserve=True`` keeps the function of raw z unchanged (a re-parameterisation: with W the feature columns of
+        ``input_proj`` and (m, r) the old mean and inverse std, W becomes W r / r' and its bias b + W r (m' - m)),
+        so statistics can be refreshed while the encoder trains; ``preserve=False`` only sets the constants (for a
+        fresh decoder, whose initialisation then meets standardised features).
+        """
+        self._check_stats(mean, std)
+        mean = mean.to(self.feature_mean)
+        inv = 1.0 / std.to(self.feature_inv_std)
+        if preserve:
+            cols = self._feature_columns()
+            w = self.input_proj.weight[:, cols] * self.feature_inv_std  # effective weight on raw z
+            self.input_proj.bias += w @ (mean - self.feature_mean)
+            self.input_proj.weight[:, cols] = w / inv
+        self.feature_mean.copy_(mean)
+        self.feature_inv_std.copy_(inv)
+
+    @torch.no_grad()
+    def fold_feature_standardisation(self) -> None:
+        """Fold the standardisation constants into ``input_proj`` and reset them to identity (the same function of
+        raw z up to rounding): W_z becomes W_z r and the bias b - W_z r m. No parameter, buffer or operation is
+        added, so the deploy runtime sees the plain architecture."""
+        cols = self._feature_columns()
+        w = self.input_proj.weight[:, cols] * self.feature_inv_std
+        self.input_proj.weight[:, cols] = w
+        self.input_proj.bias -= w @ self.feature_mean
+        self.feature_mean.zero_()
+        self.feature_inv_std.fill_(1.0)
+
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):  # type: ignore[no-untyped-def]
+        # checkpoints written before the standardisation buffers existed: identity constants
+        for name, value in (("feature_mean", 0.0), ("feature_inv_std", 1.0)):
+            state_dict.setdefault(prefix + name, torch.full((self.feature_dim,), value))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         if x.ndim != 3 or x.shape[-1] != POSE_DIM:
@@ -193,6 +234,7 @@ class PoseDenoiser(nn.Module):
                 f"expected features (M, N, {self.feature_dim}) matching poses {tuple(x.shape)}, got {tuple(z.shape)}"
             )
         m, n, _ = x.shape
+        z = (z - self.feature_mean.to(z.dtype)) * self.feature_inv_std.to(z.dtype)
         parts = [self.pose_embed(x), self.time_embed(t)[:, None, :].expand(m, n, -1), z]
         if self.pivot_flag:
             flag = torch.zeros(m, n, 1, dtype=z.dtype, device=z.device)

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from biloc_core.diffusion import DiffusionSchedule
+from biloc_core.diffusion import DiffusionSchedule, x0_bounds
 from biloc_core.errors import ConfigError
 from biloc_core.models.denoiser import POSE_DIM, PoseDenoiser
 from biloc_core.models.poses import PoseStats
@@ -25,7 +25,8 @@ WINDOW = 3
 class Localizer(nn.Module):
     """backbone: (N, C, H, W) -> (N, D) with attribute ``feature_dim``; denoiser: :class:`PoseDenoiser`.
 
-    ``ddim_steps`` and ``hypotheses`` are the decode defaults (10 / 1 for Oxford, 15 for NCLT). ``pose_stats`` (set
+    ``ddim_steps`` and ``hypotheses`` are the decode defaults (10 / 1 for Oxford, 15 for NCLT); ``x0_clip`` the
+    DDIM x0 clamp (0 = off; :mod:`biloc_core.diffusion`). ``pose_stats`` (set
     by training or by loading a model file) de-normalises the decoded poses.
     """
 
@@ -36,6 +37,7 @@ class Localizer(nn.Module):
         schedule: DiffusionSchedule,
         ddim_steps: int = 10,
         hypotheses: int = 1,
+        x0_clip: float = 0.0,
     ) -> None:
         super().__init__()
         self.backbone = backbone
@@ -43,6 +45,7 @@ class Localizer(nn.Module):
         self.schedule = schedule
         self.ddim_steps = int(ddim_steps)
         self.hypotheses = int(hypotheses)
+        self.x0_clip = float(x0_clip)
         self.pose_stats: PoseStats | None = None
 
     @property
@@ -68,7 +71,7 @@ class Localizer(nn.Module):
         """
         steps = self.ddim_steps if steps is None else int(steps)
         z, x = self.window_start(features, k, generator, x_init)
-        x0 = self.schedule.ddim_sample(lambda xt, t: self.denoiser(xt, t, z), x, steps)
+        x0 = self.schedule.ddim_sample(lambda xt, t: self.denoiser(xt, t, z), x, steps, x0_bounds(self.x0_clip))
         return x0.reshape(features.shape[0], -1, WINDOW, POSE_DIM)
 
     def window_start(

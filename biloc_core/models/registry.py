@@ -273,4 +273,6 @@ def build_model(cfg: ModelConfig) -> Localizer:
     )
     df = cfg.diffusion
     schedule = DiffusionSchedule(df.timesteps, df.beta_start, df.beta_end)
-    return Localizer(backbone, denoiser, schedule, ddim_steps=df.ddim_steps, hypotheses=df.hypotheses)
+    return Localizer(
+        backbone, denoiser, schedule, ddim_steps=df.ddim_steps, hypotheses=df.hypotheses, x0_clip=df.x0_clip
+    )

@@ -271,8 +271,10 @@ int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, si
  *           each part in input order: equal to one GEMV up to the rounding of the sum order; flag_r = [i == 0])
  *     h   = the binary trunk (bk_transformer_f32 on the M sequences)
  *     eps = W_h2 ReLU(LayerNorm(W_h1 h + b_h1)) + b_h2                     (LayerNorm as bk_msmha's: moments in double)
- *     x0  = (x - c1_s eps) / c0_s;  s < S - 1: x = c2_s x0 + c3_s eps       (c = coef[s]: sqrt(1 - a_t), sqrt(a_t),
+ *     x0  = (x - c0_s eps) / c1_s;  s < S - 1: x = c2_s x0 + c3_s eps       (c = coef[s]: sqrt(1 - a_t), sqrt(a_t),
  *                                                                            sqrt(a_next), sqrt(1 - a_next))
+ *           with clip (optional, 6 bounds b_k >= 0): x0_k = x0_k < -b_k ? -b_k : (x0_k > b_k ? b_k : x0_k) first
+ *           (torch.clamp's values, NaN passing through)
  * and the result is the last step's x0 (written to x). Real GEMVs are plain C loops (weights stored transposed,
  * input-major, so each output channel's sum runs in input order); every binary product is the trunk's. */
 typedef struct {
@@ -288,10 +290,11 @@ typedef struct {
     const float *w_h2_t, *b_h2;      /* (hidden, 6); 6 */
 } bk_decoder;
 
-/* x (M N 6): x_T in, the final x0 out; z (M N feat); temb (S, time_dim); coef (S, 4). taps (optional): per step the
- * trunk's taps (bk_tlayer_tap_floats(layers, n_layers, M N) values), step after step. One thread. */
+/* x (M N 6): x_T in, the final x0 out; z (M N feat); temb (S, time_dim); coef (S, 4); clip NULL or 6 bounds of the
+ * x0 estimate. taps (optional): per step the trunk's taps (bk_tlayer_tap_floats(layers, n_layers, M N) values),
+ * step after step. One thread. */
 int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
-                       const float *temb, const float *coef, float *taps, int path);
+                       const float *temb, const float *coef, const float *clip, float *taps, int path);
 /* Flat description of the real parts: table = {BK_DEC_FIELDS, then the BK_DEC_* values}; float fields are offsets
  * into f (nf floats), LNEPS the offset of one float. The trunk comes from bk_tlayers_from_table. */
 enum { BK_DEC_D, BK_DEC_FEAT, BK_DEC_NFREQ, BK_DEC_TDIM, BK_DEC_HID, BK_DEC_PIVOT, BK_DEC_FREQS, BK_DEC_WIN,

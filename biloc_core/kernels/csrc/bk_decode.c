@@ -120,7 +120,7 @@ static int bk_decoder_valid(const bk_decoder *dec) {
 }
 
 int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
-                       const float *temb, const float *coef, float *taps, int path) {
+                       const float *temb, const float *coef, const float *clip, float *taps, int path) {
     const int p = bk_resolve_path(path);
     size_t T, d, F, P, in_dim, hid, wide, s, r, i, k, f, tap_step;
     float *mem, *h, *u, *y, *eps;
@@ -132,6 +132,9 @@ int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M
     T = M * N, d = dec->d, F = dec->n_freqs, P = BK_POSE * (2 * F + 1), in_dim = bk_decoder_in_dim(dec);
     hid = dec->hidden, wide = d > hid ? d : hid;
     wide = wide > BK_POSE ? wide : BK_POSE; /* acc holds T rows of d, of hid, then of 6 values */
+    if (clip)
+        for (k = 0; k < BK_POSE; ++k)
+            if (!(clip[k] >= 0.0f)) return BK_ERR_ARG;
     if (T == 0 || S == 0) return BK_OK;
     tap_step = taps ? bk_tlayer_tap_floats(dec->layers, dec->n_layers, T) : 0;
     mem = (float *)malloc((T * d + T * P + 2 * T * hid + T * BK_POSE) * sizeof(float));
@@ -184,7 +187,11 @@ int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M
         bk_to_float(acc, T * BK_POSE, eps);
         /* DDIM (eta = 0): x0 = (x - sqrt(1 - a_t) eps) / sqrt(a_t); then x = sqrt(a_n) x0 + sqrt(1 - a_n) eps */
         for (i = 0; i < T * BK_POSE; ++i) {
-            const float x0 = (x[i] - c[0] * eps[i]) / c[1];
+            float x0 = (x[i] - c[0] * eps[i]) / c[1];
+            if (clip) {
+                const float b = clip[i % BK_POSE];
+                x0 = x0 < -b ? -b : (x0 > b ? b : x0);
+            }
             x[i] = s + 1 < S ? c[2] * x0 + c[3] * eps[i] : x0;
         }
     }

@@ -785,7 +785,8 @@ static void ref_gemv(const float *W, size_t n, size_t ld, size_t k0, const float
 }
 
 static void ref_decode(const bk_decoder *dec, const float *w_in, const float *w_h1, const float *w_h2, const float *z,
-                       float *x, size_t M, size_t N, size_t S, const float *temb, const float *coef, int path) {
+                       float *x, size_t M, size_t N, size_t S, const float *temb, const float *coef, const float *clip,
+                       int path) {
     const size_t d = dec->d, F = dec->n_freqs, P = 6 * (2 * F + 1), T = M * N, hid = dec->hidden;
     const size_t in_dim = P + dec->time_dim + dec->feat + (size_t)dec->pivot_flag;
     float *h = malloc(4 * T * d), *u = malloc(4 * P), *y1 = malloc(4 * hid), *y2 = malloc(4 * hid);
@@ -840,7 +841,8 @@ static void ref_decode(const bk_decoder *dec, const float *w_in, const float *w_
             for (j = 0; j < 6; ++j) eps[r * 6 + j] = (float)acc[j];
         }
         for (j = 0; j < T * 6; ++j) {
-            const float x0 = (x[j] - c[0] * eps[j]) / c[1];
+            float x0 = (x[j] - c[0] * eps[j]) / c[1];
+            if (clip) x0 = fminf(fmaxf(x0, -clip[j % 6]), clip[j % 6]); /* finite values: the same as the core's */
             x[j] = s + 1 < S ? c[2] * x0 + c[3] * eps[j] : x0;
         }
     }
@@ -871,10 +873,16 @@ static void test_decode(int path) {
     float *z = rnd_vec(T * feat + 1, -2.0f, 2.0f), *temb = rnd_vec(S * td + 1, -1.0f, 1.0f), *coef = malloc(16 * S);
     float *x = rnd_vec(T * 6, -2.0f, 2.0f), *xr = malloc(4 * T * 6), *x1 = malloc(4 * T * 6), *xin = malloc(4 * T * 6);
     float *taps = malloc(4 * S * NL * T * (3 * d + F));
+    float clipv[6];
+    const float *clip = NULL;
     float *wt_in = transposed(w_in, d, in_dim), *wt_h1 = transposed(w_h1, hid, d), *wt_h2 = transposed(w_h2, 6, hid);
     bk_decoder dec;
     size_t li, i;
     for (i = 0; i < nf; ++i) freqs[i] = (float)(1u << i);
+    if (rnd() & 1) { /* bounds that bite: x0 estimates reach several units */
+        for (i = 0; i < 6; ++i) clipv[i] = 0.2f + 1.3f * (float)(rnd() % 1000) / 1000.0f;
+        clip = clipv;
+    }
     for (i = 0; i < S; ++i) { /* sqrt(1 - a), sqrt(a) of a decreasing noise level, then the next step's */
         const float a = 0.2f + 0.7f * (float)i / (float)S, an = 0.2f + 0.7f * (float)(i + 1) / (float)S;
         coef[4 * i] = sqrtf(1.0f - a), coef[4 * i + 1] = sqrtf(a), coef[4 * i + 2] = sqrtf(an);
@@ -887,12 +895,17 @@ static void test_decode(int path) {
     dec.w_h1_t = wt_h1, dec.b_h1 = b_h1, dec.ln_g = g, dec.ln_b = lb, dec.ln_eps = 1e-5f, dec.w_h2_t = wt_h2;
     dec.b_h2 = b_h2;
     memcpy(xr, x, 4 * T * 6), memcpy(x1, x, 4 * T * 6), memcpy(xin, x, 4 * T * 6);
-    CHECK(bk_ddim_decode_f32(&dec, z, x, M, N, S, temb, coef, taps, path) == BK_OK, "decode run");
-    ref_decode(&dec, w_in, w_h1, w_h2, z, xr, M, N, S, temb, coef, path);
+    CHECK(bk_ddim_decode_f32(&dec, z, x, M, N, S, temb, coef, clip, taps, path) == BK_OK, "decode run");
+    ref_decode(&dec, w_in, w_h1, w_h2, z, xr, M, N, S, temb, coef, clip, path);
     CHECK(memcmp(x, xr, 4 * T * 6) == 0, "decode path=%s M=%zu N=%zu S=%zu d=%zu F=%zu feat=%zu time=%zu hid=%zu "
           "pivot=%d: not bit-equal to the reference", bk_path_name(path), M, N, S, d, nf, feat, td, hid, pivot);
+    if (clip) {
+        int inside = 1;
+        for (i = 0; i < T * 6; ++i) inside &= fabsf(x[i]) <= clip[i % 6];
+        CHECK(inside, "decode path=%s: a final x0 outside its clip bounds", bk_path_name(path));
+    }
     /* the taps: the trunk's inputs, step after step; without taps the same result */
-    CHECK(bk_ddim_decode_f32(&dec, z, x1, M, N, S, temb, coef, NULL, path) == BK_OK &&
+    CHECK(bk_ddim_decode_f32(&dec, z, x1, M, N, S, temb, coef, clip, NULL, path) == BK_OK &&
               memcmp(x, x1, 4 * T * 6) == 0, "decode without taps differs");
     {
         int finite = 1;
@@ -917,7 +930,7 @@ static void test_decode(int path) {
 #undef PUTF
         CHECK(bk_decoder_from_table(table, 1 + BK_DEC_FIELDS, fb, at, layers, NL, &parsed) == BK_OK, "decoder table");
         memcpy(x1, xin, 4 * T * 6);
-        CHECK(bk_ddim_decode_f32(&parsed, z, x1, M, N, S, temb, coef, NULL, path) == BK_OK &&
+        CHECK(bk_ddim_decode_f32(&parsed, z, x1, M, N, S, temb, coef, clip, NULL, path) == BK_OK &&
                   memcmp(x, x1, 4 * T * 6) == 0, "table decoder differs from the direct one");
         CHECK(bk_decoder_from_table(table, 1 + BK_DEC_FIELDS, fb, at - 1, layers, NL, &parsed) == BK_ERR_ARG,
               "a short float blob accepted");
@@ -926,8 +939,16 @@ static void test_decode(int path) {
               "a bad pivot flag accepted");
         free(fb);
     }
+    { /* a negative or NaN bound is refused */
+        float bad[6] = {1, 1, 1, 1, 1, -1};
+        CHECK(bk_ddim_decode_f32(&dec, z, x1, M, N, S, temb, coef, bad, NULL, path) == BK_ERR_ARG,
+              "a negative clip bound accepted");
+        bad[5] = NAN;
+        CHECK(bk_ddim_decode_f32(&dec, z, x1, M, N, S, temb, coef, bad, NULL, path) == BK_ERR_ARG,
+              "a NaN clip bound accepted");
+    }
     dec.n_layers = 0;
-    CHECK(bk_ddim_decode_f32(&dec, z, x, M, N, S, temb, coef, NULL, path) == BK_ERR_ARG, "no trunk accepted");
+    CHECK(bk_ddim_decode_f32(&dec, z, x, M, N, S, temb, coef, NULL, NULL, path) == BK_ERR_ARG, "no trunk accepted");
     for (li = 0; li < NL; ++li) {
         for (i = 0; i < 16; ++i) free(vecs[li][i]);
         for (i = 0; i < 6; ++i) tl_lin_free(&lins[li][i]);
