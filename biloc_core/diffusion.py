@@ -14,7 +14,7 @@ count. The K hypotheses of a window are sampled as one batch of B * K.
 ``x0_clip`` = c > 0 (off by default, as in DiffLoc) clamps every step's x0_hat before it is used: the normalised
 translation to [-c, c] (c training standard deviations around the training poses' mean) and each log q component
 to [-pi/2, pi/2] (|log q| = arccos(q_w) <= pi/2 for q_w >= 0, so no valid rotation is cut). This is the
-``clip_denoised`` safeguard of DDPM samplers: an under-trained noise predictor amplified by 1 / sqrt(a_t) (12x at
+``clip_denoised`` safeguard of DDPM samplers: an under-trained noise predictor amplified by 1 / sqrt(a_t) (13x at
 t = 99) otherwise sends the chain to poses hundreds of metres outside the map, from which it does not return.
 """
 

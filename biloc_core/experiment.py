@@ -92,7 +92,7 @@ WINDOWS_PER_S: dict[str, float] = {
 }
 
 #: Nominal training frames (= windows per epoch) per sim-town preset when no data is there yet to count.
-NOMINAL_TRAIN_FRAMES: dict[str, int] = {"tiny": 34, "small": 420, "standard": 2000}
+NOMINAL_TRAIN_FRAMES: dict[str, int] = {"tiny": 34, "small": 500, "standard": 2400}
 
 
 @dataclass(frozen=True)

@@ -12,15 +12,16 @@ statistics recalibrated, then decoder steps on the fixed eval-mode features; ful
 50 warm-up steps and cosine decay to 0; 4 (t, noise) draws per window per step; t from the 10 DDIM timesteps with
 t = 9 / 19 / 29 drawn 6 / 3 / 2 times as often as the others; the training noise widened per sample by a factor
 U[1, 2) (``Localizer.loss(noise_scale=1)``); the features fixed-standardised (constants, folded into the input
-projection at the end). Teacher decoder (diffloc-t): 1,200 steps at lr 1e-2; binary decoders: 600 steps at 4e-2.
+projection at the end). Teacher decoder (diffloc-t): 1,200 steps at lr 1e-2; binary decoders: 3,000 steps at 4e-2.
 
 Measured (``python test/test_models_overfit.py NAME[:FIELD=VALUE,...]``, shared 2-core AMD EPYC, one thread, load
-average 2-3 from other engineers' jobs, so times are ~1.5x an idle machine's):
-diffloc-t 0.32 m (144 s); reactnet-t 1.03 m (150 s); binaryvit-t 1.00 m (146 s); bhvit-t / biloc-t 1.80 m
-(135 s; 1.17 m with the decoder alone on the fresh encoder's features, 0.85 m with 1,200 steps in 294 s).
-pytest of this file: 537 s and 572 s (two runs, load 2.3-2.9). So the issue's 0.5 m is asserted for the real
-decoder only; the fully binary decoder plateaus near 1 m in a test's budget, with a run-to-run spread of
-~1.0-1.8 m, and is asserted below 1.5 m (reactnet-t, binaryvit-t) and 2.5 m (bhvit-t) (``BOUND_M``).
+average 3-4 from other jobs, so times are ~2x an idle machine's), 2026-12-13:
+diffloc-t 0.32 m (144 s, 1,200 steps; measured before the standardisation moved into the denoiser's buffers);
+binary decoders at 3,000 steps: reactnet-t 0.29 m (703 s), binaryvit-t 0.23 m (704 s), bhvit-t / biloc-t 0.46 m
+(471 s). At 600 steps they plateaued at 1.0-1.8 m (bhvit-t 0.85 m at 1,200,
+0.53 m at 2,400), and the plateau value moves by tenths of a metre with any numerical change (the binary chain is
+chaotic), so the binary budget is what the issue's 0.5 m needs: every preset is asserted below 0.5 m (``BOUND_M``).
+The file costs ~20-35 min of the CI run.
 
 How the recipe was found (decoder alone on fixed features of a fresh encoder, same data and score):
 - raw teacher features vary little between frames (per-channel std across frames 0.10): diffloc-t 37.9 m after
@@ -135,9 +136,9 @@ class Recipe:
 #: ConvStem) and ~15 s for ReActNet-ViT (all 8 x 32 tokens in every block), a few s for the pyramids.
 RECIPES = {
     "teacher": Recipe(steps=1200),
-    "reactnet_vit": Recipe(steps=600, lr=4e-2),
-    "binaryvit": Recipe(steps=600, lr=4e-2),
-    "bhvit": Recipe(steps=600, lr=4e-2),
+    "reactnet_vit": Recipe(steps=3000, lr=4e-2),
+    "binaryvit": Recipe(steps=3000, lr=4e-2),
+    "bhvit": Recipe(steps=3000, lr=4e-2),
 }
 
 
@@ -231,8 +232,8 @@ def overfit(name: str, data: dict, recipe: Recipe | None = None, seed: int = 0) 
     return err, moved, float(np.mean(losses[:5])), time.perf_counter() - start
 
 
-#: Asserted mean position error (m) per architecture (the issue asks for 0.5 m); see the module docstring.
-BOUND_M = {"diffloc-t": 0.5, "reactnet-t": 1.5, "binaryvit-t": 1.5, "bhvit-t": 2.5}
+#: Asserted mean position error (m) per architecture: the issue's 0.5 m for all (see the module docstring).
+BOUND_M = {"diffloc-t": 0.5, "reactnet-t": 0.5, "binaryvit-t": 0.5, "bhvit-t": 0.5}
 
 
 #: biloc-t is the bhvit-t architecture (BiLoc is a training recipe): the same network, trained the same way here.
