@@ -14,8 +14,8 @@
 #   presets so relative costs stay as in Table 1). The teacher's full-resolution ConvStem dominates its cost on a
 #   CPU (diffloc-t: 1.2 windows/s against 3.1 windows/s with the patch stem, docs/BENCHMARKS.md), so the sim-town
 #   teacher uses the patch stem (`model.overrides` below; students reset it with --set model.overrides={}).
-# - data: sim-town standard holds ~2,000 training frames (4 drives, every 4th sweep: 0.4 s apart), 50-80x fewer
-#   than Oxford/NCLT, so one epoch is ~125 steps of 16 windows instead of ~2,000 steps of 50.
+# - data: sim-town standard holds ~2,400 training frames (4 drives, every 4th sweep: 0.4 s apart), 50-80x fewer
+#   than Oxford/NCLT, so one epoch is ~150 steps of 16 windows instead of ~2,000 steps of 50.
 # - batch 16 instead of 50: on a small data set a smaller batch gives more optimizer steps per epoch; the learning
 #   rate (1e-3), AdamW, warm-up then cosine per iteration, clipping at 1.0 are the paper's.
 # - epochs 20 instead of 200 (warm-up 1 instead of 5), so that a binary student (bhvit-t: ~15 windows/s fp32, one

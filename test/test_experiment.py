@@ -249,10 +249,10 @@ def test_dry_run_prints_the_plan_and_status(tmp_path, capsys) -> None:
 def test_estimates_follow_epochs_frames_and_throughput(tmp_path) -> None:
     plan = build_plan(tmp_path, "standard", seeds=1)
     frames, counted = train_frames(plan)
-    assert (frames, counted) == (2000, False)
-    # 20 epochs x 2,000 windows at 14.8 windows/s; the teacher 8 epochs at 3.37 windows/s
-    assert estimate_minutes(plan, plan.step("train/bhvit_s0"), frames) == pytest.approx(20 * 2000 / 14.8 / 60)
-    assert estimate_minutes(plan, plan.step("train/teacher"), frames) == pytest.approx(8 * 2000 / 3.37 / 60)
+    assert (frames, counted) == (2400, False)
+    # 20 epochs x 2,400 windows at 14.8 windows/s; the teacher 8 epochs at 3.37 windows/s
+    assert estimate_minutes(plan, plan.step("train/bhvit_s0"), frames) == pytest.approx(20 * 2400 / 14.8 / 60)
+    assert estimate_minutes(plan, plan.step("train/teacher"), frames) == pytest.approx(8 * 2400 / 3.37 / 60)
     assert estimate_minutes(plan, plan.step("pilot"), frames) is None
     tiny = build_plan(tmp_path / "t", "tiny", seeds=1)  # the step cap (4 x batch 16) bounds the windows per epoch
     assert estimate_minutes(tiny, tiny.step("train/bhvit_s0"), 1000) == pytest.approx(2 * 64 / 14.8 / 60)

@@ -16,7 +16,7 @@ projection at the end). Teacher decoder (diffloc-t): 1,200 steps at lr 1e-2; bin
 
 Measured (``python test/test_models_overfit.py NAME[:FIELD=VALUE,...]``, shared 2-core AMD EPYC, one thread, load
 average 3-4 from other jobs, so times are ~2x an idle machine's), 2026-12-13:
-diffloc-t 0.32 m (144 s, 1,200 steps; measured before the standardisation moved into the denoiser's buffers);
+diffloc-t 0.37 m (108 s, 1,200 steps);
 binary decoders at 3,000 steps: reactnet-t 0.29 m (703 s), binaryvit-t 0.23 m (704 s), bhvit-t / biloc-t 0.46 m
 (471 s). At 600 steps they plateaued at 1.0-1.8 m (bhvit-t 0.85 m at 1,200,
 0.53 m at 2,400), and the plateau value moves by tenths of a metre with any numerical change (the binary chain is
