@@ -66,6 +66,11 @@ class ModelSection:
     x0_clip: float = 0.0
 
 
+#: ``train.loss_weighting`` values: DiffLoc's uniform weight, or the x0-space floor
+#: (:func:`biloc_core.train.timestep_weights`).
+LOSS_WEIGHTINGS = ("uniform", "x0_floor")
+
+
 @dataclass
 class TrainSection:
     """Optimisation settings (paper: batch 50, AdamW lr 1e-3, warm-up then cosine per iteration, 200 epochs).
@@ -129,8 +134,8 @@ class TrainSection:
             raise ConfigError(f"train.epochs and train.batch_size must be >= 1; found {self.epochs}, {self.batch_size}")
         if self.lr <= 0:
             raise ConfigError(f"train.lr must be > 0; found {self.lr}")
-        if self.loss_weighting not in ("uniform", "x0_floor"):
-            raise ConfigError(f"train.loss_weighting must be 'uniform' or 'x0_floor'; found {self.loss_weighting!r}")
+        if self.loss_weighting not in LOSS_WEIGHTINGS:
+            raise ConfigError(f"train.loss_weighting must be one of {LOSS_WEIGHTINGS}; found {self.loss_weighting!r}")
         if self.noise_samples < 1:
             raise ConfigError(f"train.noise_samples must be >= 1; found {self.noise_samples}")
         if self.feature_stat_frames < 2:

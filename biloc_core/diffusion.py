@@ -52,8 +52,7 @@ class DiffusionConfig:
             raise ConfigError(f"ddim_steps must be in [1, {self.timesteps}], got {self.ddim_steps}")
         if self.hypotheses < 1:
             raise ConfigError(f"hypotheses must be >= 1, got {self.hypotheses}")
-        if not (math.isfinite(float(self.x0_clip)) and float(self.x0_clip) >= 0):
-            raise ConfigError(f"x0_clip must be a finite number >= 0 (0 = off), got {self.x0_clip}")
+        x0_bounds(self.x0_clip)  # validates
 
     def to_dict(self) -> dict:
         return {

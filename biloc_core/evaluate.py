@@ -493,20 +493,15 @@ def evaluate_model(
         feats = encode_frames(
             lambda x: model.encode(x.to(dev)), lambda idx, lo=lo: cache.images(idx + lo), len(part), batch_size
         )
-        hyp = decode_windows(
-            lambda f, kk, g: model.decode(f, steps=steps, k=kk, generator=g), feats, windows - lo, k, batch_size, seed
-        )
+
+        def decode(f: torch.Tensor, kk: int, g: torch.Generator) -> torch.Tensor:
+            return model.decode(f, steps=steps, k=kk, generator=g)
+
+        hyp = decode_windows(decode, feats, windows - lo, k, batch_size, seed)
         # the control: every window decoded (K = 1) from ANOTHER window's features, so a model whose answers do not
         # change has learned the pose prior and ignores the scan
         perm = shuffled_windows(windows.shape[0], seed)
-        hyp_shuffled = decode_windows(
-            lambda f, kk, g: model.decode(f, steps=steps, k=kk, generator=g),
-            feats,
-            windows[perm] - lo,
-            1,
-            batch_size,
-            seed,
-        )
+        hyp_shuffled = decode_windows(decode, feats, windows[perm] - lo, 1, batch_size, seed)
         t_hyp, q_hyp = model.denormalize_poses(hyp)  # (N, K, 3), (N, K, 4) in the model's frame
         t_shuf, q_shuf = model.denormalize_poses(hyp_shuffled)
         newest = windows[:, -1]

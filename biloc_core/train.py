@@ -43,7 +43,7 @@ from torch import nn
 
 from biloc_core import modelfile
 from biloc_core.checkpoint import Checkpoint, capture_rng, load_checkpoint, restore_rng, save_checkpoint
-from biloc_core.config import RunConfig, resolve_path
+from biloc_core.config import LOSS_WEIGHTINGS, RunConfig, resolve_path
 from biloc_core.data.cache import CacheSettings, FrameCache, build_cache
 from biloc_core.data.windows import window_indices
 from biloc_core.errors import CacheError, ConfigError, ModelFileError
@@ -361,10 +361,6 @@ def _mix(*vals: int) -> int:
     return int.from_bytes(h, "little") & ((1 << 63) - 1)
 
 
-#: ``train.loss_weighting`` values: DiffLoc's uniform weight, or the x0-space floor (see :func:`timestep_weights`).
-LOSS_WEIGHTINGS = ("uniform", "x0_floor")
-
-
 def timestep_weights(model: Localizer, t: torch.Tensor, weighting: str) -> torch.Tensor | None:
     """Per-sample loss weights (M,) of timesteps t (M,), or None for "uniform" (DiffLoc).
 
@@ -641,7 +637,7 @@ def train(
         if phase == "build" and dd.world > 1:
             dist.barrier()
     windows, _ = window_indices(cache)
-    windows_plain = window_indices(plain)[0]  # the real frames (statistics of the feature standardisation)
+    stat_frames = np.unique(window_indices(plain)[0])  # the real frames (statistics of the feature standardisation)
     if windows.shape[0] < tc.batch_size:
         raise CacheError(f"{windows.shape[0]} training windows; need at least batch_size = {tc.batch_size}")
     t_all, q_all = frame_poses(cache, cfg.data.pose_frame)
@@ -728,7 +724,7 @@ def train(
         feature_std = None
         if tc.feature_standardisation:
             feature_std = refresh_feature_standardisation(
-                model, plain, np.unique(windows_plain), tc.feature_stat_frames, cfg.eval.batch_size, epoch > 0, dd
+                model, plain, stat_frames, tc.feature_stat_frames, cfg.eval.batch_size, epoch > 0, dd
             )
         module.train()
         sampler.set_epoch(epoch)

@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 import torch
 from test_deploy import STUDENTS, _briefly_trained, _info, _rel
-from test_deploy_trunk import _calls, _decoder_variant
+from test_deploy_trunk import _assert_exact_decisions_all_in_c, _calls, _decoder_variant
 
 from biloc_core import kernels as K
-from biloc_core.complexity import count_macs
-from biloc_core.deploy import binary_mac_share, decision_flips, export_deploy, load_deploy, to_deploy
+from biloc_core.deploy import export_deploy, load_deploy, to_deploy
 from biloc_core.deploy.fused import _FusedLocalizer, _KernelBlocks, _KernelDecode
 from biloc_core.errors import ConfigError, KernelError
 from biloc_core.models.denoiser import PoseDenoiser
@@ -72,16 +71,7 @@ def test_whole_decode_is_one_c_call_equal_to_the_training_model(name: str) -> No
         m.encode(image)
         m.decode_window(window[:1], steps=2, k=2, x_init=x_init[:1, :2])
 
-    flips, total = decision_flips(model, dm, run)  # the decode's taps, step after step, stand in for the linears
-    n_layers, d = len(model.denoiser.layers), model.denoiser.input_proj.out_features
-    ffn = model.denoiser.layers[0].mlp.fc1.out_features
-    assert total > 2 * 2 * 3 * n_layers * (5 * d + ffn)  # the decoder: steps x K x tokens x (q, k, v, o, fc1, fc2)
-    assert flips / total <= 1e-5
-    in_c, in_torch = binary_mac_share(dm, lambda: run(dm))
-    with torch.no_grad(), count_macs(model) as counted:
-        run(model)
-    assert in_torch == 0 and in_c == sum(counted.binary.values())
-    assert (in_c, in_torch) == binary_mac_share(per_step, lambda: run(per_step))
+    _assert_exact_decisions_all_in_c(model, dm, per_step, run)  # the decode's taps, step after step
     assert not dm.kernel_decode.record_taps and dm.kernel_decode.taps == []
 
 

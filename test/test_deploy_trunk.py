@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -75,7 +76,18 @@ def test_trunk_equals_the_per_op_runtime_and_the_training_model(name: str) -> No
         m.encode(image)
         m.decode_window(window, steps=2, k=2, x_init=x_init)
 
-    flips, total = decision_flips(model, dm, run)  # the C blocks' taps stand in for the linears' inputs
+    _assert_exact_decisions_all_in_c(model, dm, per_op, run)
+    assert not trunk.record_taps and trunk.taps == []  # decision_flips leaves the trunk as it found it
+
+
+def _assert_exact_decisions_all_in_c(
+    model: torch.nn.Module, dm: torch.nn.Module, other: torch.nn.Module, run: Callable[[torch.nn.Module], None]
+) -> None:
+    """``run`` (at least 2 decode steps of K = 2 on a window) on the deploy model ``dm``: binarisation flip rate
+    <= 1e-5 against the training ``model`` over every decoder linear's inputs (the C calls' taps stand in for them),
+    every binary MAC in C and as many as ``complexity`` counts, and ``other`` (another deploy variant) executing the
+    same MACs."""
+    flips, total = decision_flips(model, dm, run)
     n_layers, d = len(model.denoiser.layers), model.denoiser.input_proj.out_features
     ffn = model.denoiser.layers[0].mlp.fc1.out_features
     assert total > 2 * 2 * 3 * n_layers * (5 * d + ffn)  # the decoder: steps x K x tokens x (q, k, v, o, fc1, fc2)
@@ -84,8 +96,7 @@ def test_trunk_equals_the_per_op_runtime_and_the_training_model(name: str) -> No
     with torch.no_grad(), count_macs(model) as counted:
         run(model)
     assert in_torch == 0 and in_c == sum(counted.binary.values())
-    assert (in_c, in_torch) == binary_mac_share(per_op, lambda: run(per_op))
-    assert not trunk.record_taps and trunk.taps == []  # decision_flips leaves the trunk as it found it
+    assert (in_c, in_torch) == binary_mac_share(other, lambda: run(other))
 
 
 def _decoder_variant(options: dict[str, object]) -> torch.nn.Module:

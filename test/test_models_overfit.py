@@ -184,12 +184,10 @@ def overfit(name: str, data: dict, recipe: Recipe | None = None, seed: int = 0) 
     before: list[torch.Tensor] = []
     start = time.perf_counter()
     losses: list[float] = []
-    stats: list[torch.Tensor] = []
 
     def standardise_with(feats: torch.Tensor) -> None:
         f = feats.detach()
-        stats[:] = [f.mean(dim=0), f.std(dim=0).clamp_min(1e-6)]
-        model.denoiser.set_feature_standardisation(*stats, preserve=False)
+        model.denoiser.set_feature_standardisation(f.mean(dim=0), f.std(dim=0).clamp_min(1e-6), preserve=False)
 
     def step(feats: torch.Tensor) -> None:
         model.denoiser.train()
@@ -210,7 +208,7 @@ def overfit(name: str, data: dict, recipe: Recipe | None = None, seed: int = 0) 
         model.backbone.train()
         feats = model.encode(data["images"])  # (64, D) with the encoder's graph
         leaf = feats.detach().requires_grad_()
-        if not stats:
+        if not before:  # the first encoder pass
             standardise_with(leaf)
             # after the first forward: BHViT's 2-bit attention quantizers set their alpha from the first batch
             before = [p.detach().clone() for p in model.backbone.parameters()]
