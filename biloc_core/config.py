@@ -96,6 +96,10 @@ class TrainSection:
             re-parameterisation (``PoseDenoiser.set_feature_standardisation``). Without it a fresh encoder's
             nearly constant tokens are ignored by the decoder (docs/training.md). False = DiffLoc's plain input.
         feature_stat_frames: frames encoded for those statistics (>= 2).
+        pose_head_weight: w >= 0; with w > 0 a training-only linear head regresses every distinct frame's
+            normalised pose [t_norm, log q] from its encoder feature, and w times that L1 joins the loss (a
+            PoseNet-style place signal for an encoder trained from scratch; docs/training.md). The head is not part
+            of the model file. 0 = DiffLoc's loss (default).
         bf16: bf16 autocast on CPU (see docs/BENCHMARKS.md for where it helps).
         seed: seeds model init, window order, augmentation and dropout.
         teacher: path of the teacher run directory or checkpoint (student stage with aux, or teacher features).
@@ -119,6 +123,7 @@ class TrainSection:
     loss_weighting: str = "uniform"
     feature_standardisation: bool = True
     feature_stat_frames: int = 256
+    pose_head_weight: float = 0.0
     bf16: bool = False
     seed: int = 0
     teacher: str | None = None
@@ -138,6 +143,8 @@ class TrainSection:
             raise ConfigError(f"train.loss_weighting must be one of {LOSS_WEIGHTINGS}; found {self.loss_weighting!r}")
         if self.noise_samples < 1:
             raise ConfigError(f"train.noise_samples must be >= 1; found {self.noise_samples}")
+        if not self.pose_head_weight >= 0:
+            raise ConfigError(f"train.pose_head_weight must be >= 0; found {self.pose_head_weight}")
         if self.feature_stat_frames < 2:
             raise ConfigError(f"train.feature_stat_frames must be >= 2; found {self.feature_stat_frames}")
 

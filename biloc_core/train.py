@@ -61,6 +61,7 @@ from biloc_core.projection import ProjectionConfig
 CHECKPOINT = "checkpoint.safetensors"
 BEST = "best.safetensors"
 METRICS = "metrics.jsonl"
+POSE_HEAD = "pose_head"  # checkpoint ``extra`` prefix of the training-only pose head
 
 
 # --- model and data setup ---------------------------------------------------------------------------------------
@@ -427,11 +428,20 @@ class TrainModule(nn.Module):
     (``grad_norms``), the auxiliary one after the gate (0 after the stop epoch).
     """
 
-    def __init__(self, model: Localizer, aux: AuxiliaryObjective | None = None, weighting: str = "uniform") -> None:
+    def __init__(
+        self,
+        model: Localizer,
+        aux: AuxiliaryObjective | None = None,
+        weighting: str = "uniform",
+        pose_head_weight: float = 0.0,
+    ) -> None:
         super().__init__()
         self.model = model
         self.aux = aux
         self.weighting = weighting
+        self.pose_head_weight = float(pose_head_weight)
+        # training-only: regresses each frame's normalised pose (6,) from its feature (train.pose_head_weight)
+        self.pose_head = nn.Linear(model.feature_dim, 6) if self.pose_head_weight > 0 else None
         self.grad_norms: dict[str, torch.Tensor] = {}
 
     def forward(
@@ -445,10 +455,12 @@ class TrainModule(nn.Module):
         t_frames: torch.Tensor | None = None,
         q_frames: torch.Tensor | None = None,
         aux_gate: float = 1.0,
+        frame_poses: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """images (U, 5, H, W) distinct frames; inverse (B, 3) rows of ``images`` per window; poses (B, 3, 6);
         t (B * S,), noise (B * S, 3, 6) (S draws per window, see ``localization_loss``); z_star (U, Dt),
-        t_frames (U, 3) metres, q_frames (U, 4) for the auxiliary terms."""
+        t_frames (U, 3) metres, q_frames (U, 4) for the auxiliary terms; frame_poses (U, 6) normalised poses of
+        the distinct frames, the pose head's targets (needed when it exists)."""
         z = self.model.encode(images)  # (U, D)
         self.grad_norms = {}
         z_loc = z.view_as(z)
@@ -456,6 +468,11 @@ class TrainModule(nn.Module):
             z_loc.register_hook(self._recorder("loc"))
         feats = z_loc[inverse]  # (B, 3, D)
         out = localization_loss(self.model, feats, poses, t, noise, self.weighting)
+        if self.pose_head is not None:
+            if frame_poses is None or frame_poses.shape != (z.shape[0], 6):
+                got = None if frame_poses is None else tuple(frame_poses.shape)
+                raise ConfigError(f"the pose head needs frame_poses of shape ({z.shape[0]}, 6); got {got}")
+            out["pose_l1"] = F.l1_loss(self.pose_head(z).float(), frame_poses.float())
         if self.aux is not None and z_star is not None:
             z_aux = _GradGate.apply(z, float(aux_gate))
             if z_aux.requires_grad:
@@ -477,6 +494,8 @@ class TrainModule(nn.Module):
             out["total"] = out["loss"] + terms.total
         else:
             out["total"] = out["loss"]
+        if "pose_l1" in out:
+            out["total"] = out["total"] + self.pose_head_weight * out["pose_l1"]
         return out
 
     def _recorder(self, name: str, scale: float = 1.0) -> Callable[[torch.Tensor], None]:
@@ -677,7 +696,7 @@ def train(
         )
     if aux is not None:
         aux.to(device)
-    module = TrainModule(model, aux, tc.loss_weighting)
+    module = TrainModule(model, aux, tc.loss_weighting, tc.pose_head_weight)
     net: nn.Module = module
     if dd.world > 1:
         net = nn.parallel.DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
@@ -701,6 +720,8 @@ def train(
         model.load_state_dict(ck.model)
         if aux is not None:
             aux.load_state_dict(ck.aux)
+        if module.pose_head is not None:
+            module.pose_head.load_state_dict(_unprefixed(ck.extra, POSE_HEAD))
         opt.load_state_dict(ck.optimizer)
         sched.load_state_dict(ck.scheduler)
         restore_rng(ck.rng)
@@ -744,6 +765,8 @@ def train(
                 for x in window_noise(tc.seed, epoch, wid, model.schedule.timesteps, tc.noise_scale, tc.noise_samples)
             )
             kwargs: dict[str, Any] = {}
+            if module.pose_head is not None:
+                kwargs["frame_poses"] = poses_norm[torch.from_numpy(uniq)].to(device)
             if tf is not None:
                 u = torch.from_numpy(uniq)
                 kwargs = {
@@ -809,6 +832,7 @@ def train(
                 config=cfg.to_dict(),
                 model_config=model_config,
                 aux=aux.state_dict() if aux is not None else {},
+                extra=_prefixed(module.pose_head.state_dict(), POSE_HEAD) if module.pose_head is not None else {},
                 optimizer=opt.state_dict(),
                 scheduler=sched.state_dict(),
                 rng=rng,
@@ -840,6 +864,14 @@ def _gather_rng_states(dd: _Dist, device: torch.device) -> list[torch.Tensor]:
     out = [torch.empty_like(local) for _ in range(dd.world)]
     dist.all_gather(out, local)
     return [o.cpu() for o in out]
+
+
+def _prefixed(sd: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {f"{prefix}.{k}": v for k, v in sd.items()}
+
+
+def _unprefixed(sd: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {k[len(prefix) + 1 :]: v for k, v in sd.items() if k.startswith(prefix + ".")}
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:

@@ -141,11 +141,40 @@ def test_noise_scale_widens_each_window_by_one_factor_in_one_to_one_plus_c() -> 
         window_noise(1, 2, ids, 100, noise_scale=-0.5)
 
 
-def test_kill_and_resume_reproduces_the_uninterrupted_losses(drives, tmp_path) -> None:
-    cfg = RunConfig.from_dict(tiny_recipe(drives, epochs=3, val_every=1))
+def test_pose_head_adds_its_weighted_l1_to_the_total_and_leaves_the_localization_loss() -> None:
+    torch.manual_seed(0)
+    model = build_model(model_config_from(RunConfig.from_dict(tiny_recipe(["unused"])))).eval()
+    plain, headed = TrainModule(model), TrainModule(model, pose_head_weight=0.5)
+    assert plain.pose_head is None and isinstance(headed.pose_head, torch.nn.Linear)
+    assert headed.pose_head.out_features == 6 and headed.pose_head.in_features == model.feature_dim
+    images = torch.randn(4, 5, 16, 64)
+    inverse = torch.tensor([[0, 1, 2], [1, 2, 3]])
+    poses, targets = torch.randn(2, 3, 6), torch.randn(4, 6)
+    t, noise = torch.tensor([10, 80]), torch.randn(2, 3, 6)
+    with torch.no_grad():
+        a = plain(images, inverse, poses, t, noise)
+        b = headed(images, inverse, poses, t, noise, frame_poses=targets)
+        ref = (headed.pose_head(model.encode(images)) - targets).abs().mean()
+    assert b["loss"].item() == pytest.approx(a["loss"].item(), abs=1e-7)  # the localization loss is unchanged
+    assert b["pose_l1"].item() == pytest.approx(ref.item(), rel=1e-6) and b["pose_l1"].item() > 0.1
+    assert b["total"].item() == pytest.approx(a["total"].item() + 0.5 * ref.item(), rel=1e-6)
+    assert "pose_l1" not in a
+    with pytest.raises(ConfigError, match="frame_poses"):
+        headed(images, inverse, poses, t, noise)
+    with pytest.raises(ConfigError, match="pose_head_weight"):
+        RunConfig.from_dict(tiny_recipe(["unused"], pose_head_weight=-1.0))
+
+
+@pytest.mark.parametrize("pose_head_weight", [0.0, 0.5])
+def test_kill_and_resume_reproduces_the_uninterrupted_losses(drives, tmp_path, pose_head_weight) -> None:
+    cfg = RunConfig.from_dict(tiny_recipe(drives, epochs=3, val_every=1, pose_head_weight=pose_head_weight))
     cfg = cfg.with_overrides([f"data.val_bags={json.dumps(drives[1:])}", f"data.cache_dir={tmp_path / 'cache'}"])
     full = train(cfg, tmp_path / "full")
-    ref = [s["loss"] for s in _steps(tmp_path / "full")]
+    ref = [s["total"] for s in _steps(tmp_path / "full")]
+    if pose_head_weight:  # the head trains, and its state is in the checkpoint (restored on resume)
+        assert all(s["pose_l1"] > 0 for s in _steps(tmp_path / "full"))
+        extra = load_checkpoint(tmp_path / "full" / "checkpoint.safetensors").extra
+        assert sorted(extra) == ["pose_head.bias", "pose_head.weight"]
     assert full.epochs_done == 3 and len(ref) == 3 * (full.global_step // 3)
 
     def kill(rec: dict) -> None:
@@ -157,7 +186,7 @@ def test_kill_and_resume_reproduces_the_uninterrupted_losses(drives, tmp_path) -
     with pytest.raises(ConfigError, match="--resume"):
         train(cfg, tmp_path / "killed")
     resumed = train(cfg, tmp_path / "killed", resume=True)
-    got = [s["loss"] for s in _steps(tmp_path / "killed")]
+    got = [s["total"] for s in _steps(tmp_path / "killed")]
     assert resumed.epochs_done == 3
     assert len(got) == len(ref)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
