@@ -1,4 +1,7 @@
-"""Scan Context place recognition (Kim & Kim, IROS 2018), the retrieval baseline of the evaluation.
+"""Place retrieval: Scan Context (Kim & Kim, IROS 2018), the retrieval baseline of the evaluation, and nearest
+neighbours in a network's feature space (:func:`nearest_by_feature`, the training loop's place-information check).
+
+Scan Context is written from the paper:
 
 Written from the paper:
 
@@ -150,3 +153,19 @@ def points_from_range_image(
     m = np.asarray(mask, bool)
     xyz = img[1:4][:, m] * np.asarray(std[1:4])[:, None] + np.asarray(mean[1:4])[:, None]
     return xyz.T
+
+
+def nearest_by_feature(query: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Index of each query's nearest reference in Euclidean distance after standardising every channel by the
+    reference set's mean and std (so that no channel's scale decides alone; a constant channel counts as 0).
+
+    query (Q, D), reference (R, D) float features, R >= 1; returns (Q,) int64 indices into ``reference``.
+    """
+    q, r = np.asarray(query, np.float64), np.asarray(reference, np.float64)
+    if q.ndim != 2 or r.ndim != 2 or q.shape[1] != r.shape[1] or r.shape[0] < 1:
+        raise ConfigError(f"expected query (Q, D) and reference (R >= 1, D); got {q.shape}, {r.shape}")
+    mean, std = r.mean(axis=0), r.std(axis=0)
+    scale = np.where(std > 0, 1.0 / np.where(std > 0, std, 1.0), 0.0)
+    qs, rs = (q - mean) * scale, (r - mean) * scale
+    d2 = (qs * qs).sum(1)[:, None] - 2.0 * qs @ rs.T + (rs * rs).sum(1)[None, :]
+    return d2.argmin(axis=1).astype(np.int64)

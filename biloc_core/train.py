@@ -341,7 +341,7 @@ def refresh_feature_standardisation(
     device = next(model.parameters()).device
     stats = torch.zeros(2, model.feature_dim, device=device)
     if dd.main:
-        sel = frames[np.linspace(0, frames.size - 1, min(n_frames, frames.size)).round().astype(np.int64)]
+        sel = _evenly_spaced(frames, n_frames)
         was_training = model.training
         model.eval()
         f = encode_frames(
@@ -355,6 +355,11 @@ def refresh_feature_standardisation(
     std = stats[1].clamp_min(max(float(stats[1].mean()) * 1e-3, 1e-8))  # a dead channel stays finite
     model.denoiser.set_feature_standardisation(stats[0], std, preserve=preserve)
     return float(stats[1].mean())
+
+
+def _evenly_spaced(frames: np.ndarray, n: int) -> np.ndarray:
+    """Up to ``n`` evenly spaced entries of ``frames`` (all of them when there are fewer), first and last kept."""
+    return frames[np.linspace(0, frames.size - 1, min(n, frames.size)).round().astype(np.int64)]
 
 
 def _mix(*vals: int) -> int:
@@ -657,6 +662,7 @@ def train(
             dist.barrier()
     windows, _ = window_indices(cache)
     stat_frames = np.unique(window_indices(plain)[0])  # the real frames (statistics of the feature standardisation)
+    knn_frames = _evenly_spaced(stat_frames, tc.feature_stat_frames)  # the validation's feature-retrieval reference
     if windows.shape[0] < tc.batch_size:
         raise CacheError(f"{windows.shape[0]} training windows; need at least batch_size = {tc.batch_size}")
     t_all, q_all = frame_poses(cache, cfg.data.pose_frame)
@@ -817,7 +823,7 @@ def train(
         if feature_std is not None:
             ep["feature_std"] = feature_std
         if val_cache is not None and tc.val_every and ((epoch + 1) % tc.val_every == 0 or epoch + 1 == tc.epochs):
-            ep.update(validate(module.model, val_cache, cfg, tc.seed))
+            ep.update(validate(module.model, val_cache, cfg, tc.seed, (plain, knn_frames)))
         improved = "val_mean_t_m" in ep and ep["val_mean_t_m"] < best
         if improved:
             best = ep["val_mean_t_m"]
@@ -887,10 +893,23 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 
 @torch.no_grad()
-def validate(model: Localizer, cache: FrameCache, cfg: RunConfig, seed: int) -> dict[str, float]:
+def validate(
+    model: Localizer,
+    cache: FrameCache,
+    cfg: RunConfig,
+    seed: int,
+    reference: tuple[FrameCache, np.ndarray] | None = None,
+) -> dict[str, float]:
     """Validation loss (fixed per-window noise) and K=1 errors of the newest frames of up to
-    ``eval.batch_size * 8`` evenly spaced windows (each frame encoded once)."""
+    ``eval.batch_size * 8`` evenly spaced windows (each frame encoded once).
+
+    With ``reference`` = (training cache, global frame indices): also the place information in the features alone,
+    as the position error (m) of nearest-neighbour retrieval of each newest frame among the reference frames
+    (:func:`biloc_core.retrieval.nearest_by_feature`): ``val_feature_knn_mean_t_m`` / ``_median_t_m``. A fresh or
+    collapsed encoder retrieves no better than chance; the decoder cannot localise better than its features allow.
+    """
     from biloc_core.evaluate import decode_windows, encode_frames, errors
+    from biloc_core.retrieval import nearest_by_feature
 
     was_training = model.training
     model.eval()
@@ -915,11 +934,27 @@ def validate(model: Localizer, cache: FrameCache, cfg: RunConfig, seed: int) -> 
     hyp = decode_windows(lambda f, k, g: model.decode(f, k=k, generator=g), feats, local, 1, cfg.eval.batch_size, seed)
     t_hat, q_hat = model.denormalize_poses(hyp[:, 0])
     te, re = errors(t_hat, q_hat, t_all[win[:, -1]], q_all[win[:, -1]])
-    model.train(was_training)
-    return {
+    out = {
         "val_loss": float(loss["loss"]),
         "val_mean_t_m": float(te.mean()),
         "val_mean_r_deg": float(re.mean()),
         "val_median_t_m": float(np.median(te)),
         "val_windows": int(win.shape[0]),
     }
+    if reference is not None:
+        ref_cache, ref_frames = reference
+        ref_feats = encode_frames(
+            lambda x: model.encode(x.to(device)),
+            lambda idx: ref_cache.images(ref_frames[idx]),
+            ref_frames.size,
+            cfg.eval.batch_size,
+        )
+        nn_idx = nearest_by_feature(
+            feats[torch.from_numpy(local[:, -1])].float().cpu().numpy(), ref_feats.float().cpu().numpy()
+        )
+        t_ref = frame_poses(ref_cache, cfg.data.pose_frame)[0][ref_frames]
+        knn = np.linalg.norm(t_ref[nn_idx] - t_all[win[:, -1]], axis=1)
+        out["val_feature_knn_mean_t_m"] = float(knn.mean())
+        out["val_feature_knn_median_t_m"] = float(np.median(knn))
+    model.train(was_training)
+    return out

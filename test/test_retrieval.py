@@ -10,6 +10,7 @@ from biloc_core.geometry import euler_from_quat, quat_from_euler, transform_poin
 from biloc_core.retrieval import (
     ScanContextConfig,
     ScanContextIndex,
+    nearest_by_feature,
     points_from_range_image,
     ring_key,
     sc_distance,
@@ -95,3 +96,16 @@ def test_bad_inputs() -> None:
         ScanContextIndex(np.zeros((0, 20, 60)), np.zeros((0, 3)), np.zeros((0, 4)))
     with pytest.raises(ConfigError, match="differ"):
         sc_distance(np.zeros((2, 3)), np.zeros((2, 4)))
+
+
+def test_nearest_by_feature_standardises_each_channel_by_the_reference() -> None:
+    # channel 0 spans 1000 units, channel 1 spans 1: raw distances follow channel 0 alone
+    ref = np.array([[0.0, 0.0], [10.0, 1.0], [1000.0, 0.0], [1000.0, 1.0]])
+    query = np.array([[6.0, 0.0], [6.0, 1.0]])
+    np.testing.assert_array_equal(nearest_by_feature(query, ref), [0, 1])
+    raw = ((query[:, None] - ref[None]) ** 2).sum(-1).argmin(1)
+    assert raw.tolist() == [1, 1]  # what an unstandardised search gives
+    # a constant reference channel is ignored, not divided by zero
+    np.testing.assert_array_equal(nearest_by_feature(np.array([[5.0, 9.0]]), np.array([[5.0, 0.0], [6.0, 0.0]])), [0])
+    with pytest.raises(ConfigError, match="reference"):
+        nearest_by_feature(np.zeros((2, 3)), np.zeros((4, 2)))

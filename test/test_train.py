@@ -190,6 +190,11 @@ def test_kill_and_resume_reproduces_the_uninterrupted_losses(drives, tmp_path, p
     assert resumed.epochs_done == 3
     assert len(got) == len(ref)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
+    # the validation drive is a training drive: every frame's features retrieve that frame itself (0 m)
+    epochs = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines() if '"epoch"' in x]
+    val = [e for e in epochs if e["kind"] == "epoch"]
+    assert len(val) == 3 and all(e["val_feature_knn_median_t_m"] == 0.0 for e in val)
+    assert all(0.0 <= e["val_feature_knn_mean_t_m"] < 1.0 for e in val)
     # a finished run resumed again does nothing
     again = train(cfg, tmp_path / "killed", resume=True)
     assert again.global_step == full.global_step
