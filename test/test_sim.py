@@ -324,6 +324,31 @@ def test_seeds_separate_district_and_drives(world):
     assert speeds.max() <= 15.0 and speeds.max() > 8.0 and (speeds < 0.05).any()  # stops happen
 
 
+def _share_seen(plan, refs) -> float:
+    """Share of a plan's recorded sweeps with a pose of ``refs`` within 5 m and 30 deg heading."""
+
+    def poses(p):
+        tr, s = p.trajectory, p.sweep_starts
+        return np.stack([np.interp(s, tr.t, tr.xy[:, 0]), np.interp(s, tr.t, tr.xy[:, 1])], 1), np.interp(
+            s, tr.t, tr.yaw
+        )
+
+    xy, yaw = poses(plan)
+    rxy, ryaw = (np.concatenate(v) for v in zip(*(poses(r) for r in refs), strict=True))
+    near = np.linalg.norm(xy[:, None] - rxy[None], axis=2) < 5.0
+    turn = np.abs((yaw[:, None] - ryaw[None] + np.pi) % (2 * np.pi) - np.pi) < np.radians(30.0)
+    return float((near & turn).any(axis=1).mean())
+
+
+def test_training_drives_repeat_their_places_and_test_drives_add_novel_ones(world):
+    plans = {p.name: p for p in plan_drives(world, get_sim_preset("standard"), 0)}
+    train = [plans[f"train_{i:02d}"] for i in range(4)]
+    repeat = [_share_seen(p, train[:i]) for i, p in enumerate(train) if i]
+    assert np.mean(repeat) > 0.6 and max(repeat) > 0.8  # measured 0.84, 1.0, 0.19 (a drive may explore)
+    seen = [_share_seen(plans[f"test_{i:02d}"], train) for i in range(4)]
+    assert min(seen) > 0.5 and min(seen) < 0.95  # mostly seen places, with novel stretches (0.63-0.89)
+
+
 def test_world_has_the_district_features(world):
     names = {m.name: i for i, m in enumerate(mats.MATERIALS)}
     used = set(np.unique(world.materials).tolist()) | set(np.unique(world.ground.material).tolist())

@@ -1,8 +1,10 @@
 """Routes, speed profiles and trajectories of the drives and of the moving vehicles around them.
 
-A route is a random walk over the street graph (no U-turns). Training drives prefer streets no earlier training
-drive took, so that together they cover the district; test and validation drives prefer streets the training
-drives took (in either direction) but still take some others: novel stretches. The centre line of the walk
+A route is a random walk over the street graph (no U-turns). The first training drive walks freely; every later
+drive, training, test or validation, starts on a street an earlier training drive took and prefers streets driven
+in the same direction in training, but still takes some others: so the training drives repeat most of their
+places, as Oxford's and NCLT's training sequences do (a place learnt from one pass is not learnt), and test drives
+add novel stretches. The centre line of the walk
 (through the roundabout counter-clockwise on its ring) is smoothed, offset to the right by a lane offset that
 wanders by a few decimetres, and time-parameterised with a speed profile: a cruise speed per street
 (5-14.5 m/s), a lateral-acceleration limit in turns (never below 3 m/s), stops at some junctions,
@@ -51,9 +53,9 @@ def plan_route(
 
     Args:
         seen: directed streets (edge, forward) of earlier training drives (None: no preference).
-        prefer_seen: True for test/validation drives (they start on, and mostly keep to, streets driven in the
-            same direction in training: "seen" places, as evaluation labels them by position and heading); False
-            for training drives (they prefer streets and directions no earlier training drive took).
+        prefer_seen: True: start on, and mostly keep to, streets driven in the same direction in ``seen`` ("seen"
+            places, as evaluation labels them by position and heading; what every drive after the first does);
+            False: prefer streets and directions not in ``seen`` (exploration).
     """
     if seen and prefer_seen:
         e0, fwd0 = sorted(seen)[int(rng.integers(len(seen)))]

@@ -80,7 +80,7 @@ def plan_drives(
     for chrono, (split, i, seed) in enumerate(roles):
         rng = np.random.default_rng([seed, _ROLE_TAG[split], i])
         length = preset.validation_route_length_m if split == "validation" else preset.route_length_m
-        route = plan_route(world.roads, rng, length, seen if (split != "train" or seen) else None, split != "train")
+        route = plan_route(world.roads, rng, length, seen or None, True)  # drives after the first repeat places
         if split == "train":
             seen |= route.directed()
         traj = drive_trajectory(world.roads, route, rng)

@@ -3,7 +3,7 @@
 Sizing of ``standard`` (docs/simulation.md): the training issue has ~10 runs of <= 90 min on 2 CPU cores, so the
 benchmark holds ~2,500 training frames (4 drives of ~1.2 km) recorded every 4th sweep of the 10 Hz sensor (0.4 s
 apart: NCLT's frame spacing after its ~5 Hz sync and stride 2), full HDL-32E resolution, 4 test drives, and 2
-validation drives from another drive seed for model selection: 5,456 scans with world and drive seed 0.
+validation drives from another drive seed for model selection: 5,338 scans with world and drive seed 0.
 """
 
 from __future__ import annotations
