@@ -775,7 +775,7 @@ def train(
                 kwargs["frame_poses"] = poses_norm[torch.from_numpy(uniq)].to(device)
             if tf is not None:
                 u = torch.from_numpy(uniq)
-                kwargs = {
+                kwargs |= {
                     "z_star": torch.from_numpy(tf.features[uniq]).to(device),
                     "t_frames": t_centred[u].to(device),
                     "q_frames": q_t[u].to(device),

@@ -249,7 +249,14 @@ def test_student_with_aux_objective_end_to_end(drives, tmp_path) -> None:
         ["data.projection={}", "model.overrides.image_hw=[32, 512]", f"data.cache_dir={cache}"]
     )
     train(teacher_cfg, tmp_path / "teacher")
-    student = tiny_recipe(drives, stage="student", epochs=2, max_steps_per_epoch=2, teacher=str(tmp_path / "teacher"))
+    student = tiny_recipe(
+        drives,
+        stage="student",
+        epochs=2,
+        max_steps_per_epoch=2,
+        teacher=str(tmp_path / "teacher"),
+        pose_head_weight=0.5,
+    )
     student["data"]["projection"] = {}
     student["data"]["cache_dir"] = str(cache)
     student["model"] = {"preset": "bhvit-t", "overrides": STUDENT_OVERRIDES, "ddim_steps": 2}
@@ -266,6 +273,7 @@ def test_student_with_aux_objective_end_to_end(drives, tmp_path) -> None:
         assert 0.5 <= s["mask_min"] <= s["mask_mean"] <= s["mask_max"] < 1.0
         assert 0.0 <= s["plan_entropy_rel"] <= 1.0 + 1e-6
         assert math.isfinite(s["aux_feat"]) and math.isfinite(s["aux_ot"])
+        assert s["pose_l1"] > 0 and s["total"] > s["loss"]  # the pose head trains beside the auxiliary objective
     feats = sorted(cache.rglob("teacher-*.npy"))
     assert len(feats) == 2  # one file per cached bag, beside its frames
     assert np.load(feats[0]).shape[1] == 16
