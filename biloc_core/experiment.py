@@ -60,6 +60,11 @@ class Profile:
     overrides: tuple[str, ...] = ()
 
 
+#: The teacher's additions to the recipe: the pose head stands in for the DINOv2 initialisation this machine cannot
+#: download (docs/training.md: on the repeated sim-town drives it was worth 13 m at equal epochs and kept the token
+#: std at 0.19 against 0.036). The students keep the paper's losses (pose_head_weight 0, the recipe's default).
+TEACHER_OVERRIDES: tuple[str, ...] = ("train.pose_head_weight=1.0",)
+
 #: Budget per preset (docs/training.md, "Running the comparison"). standard: 20 student epochs of ~125 steps at
 #: ~15 windows/s (bhvit-t, one thread) ~ 45 min + validation; the patch-stem teacher at ~10 min/epoch gets 8 epochs.
 PROFILES: dict[str, Profile] = {
@@ -210,7 +215,7 @@ def build_plan(
         raise ConfigError(f"seeds must be >= 1; found {seeds}")
     prof = PROFILES[preset]
     common = [f"train.max_steps_per_epoch={prof.max_steps_per_epoch}", *prof.overrides]
-    teacher_o = [*common, "train.stage=teacher", f"train.epochs={prof.teacher_epochs}", *extra]
+    teacher_o = [*common, "train.stage=teacher", f"train.epochs={prof.teacher_epochs}", *TEACHER_OVERRIDES, *extra]
     teacher_dir = Path(out).absolute() / "runs" / "teacher"
 
     def student(method: str, seed: int, more: Sequence[str] = ()) -> list[str]:

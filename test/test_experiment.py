@@ -85,6 +85,7 @@ def test_plan_holds_the_comparison_in_dependency_order(tmp_path) -> None:
         epochs = std.teacher_epochs if run == "teacher" else std.student_epochs
         assert f"train.epochs={epochs}" in s.overrides
         assert ("aux.enabled=true" in s.overrides) == run.startswith("biloc")
+        assert ("train.pose_head_weight=1.0" in s.overrides) == (run == "teacher")  # students: the paper's losses
     assert f"train.teacher={(tmp_path / 'runs' / 'teacher').absolute()}" in trains["biloc_s0"].overrides
     assert "model.preset=reactnet-t" in trains["reactnet"].overrides
     assert {trains[f"bhvit_s{i}"].seed for i in range(3)} == {0, 1, 2}
