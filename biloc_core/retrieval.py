@@ -3,8 +3,6 @@ neighbours in a network's feature space (:func:`nearest_by_feature`, the trainin
 
 Scan Context is written from the paper:
 
-Written from the paper:
-
 - descriptor: the plane around the sensor is cut into ``rings`` x ``sectors`` bins (ring = planar range bin of
   ``max_range_m / rings``, sector = azimuth bin of 2 pi / ``sectors``); each bin holds the maximum point height
   (z + ``height_offset_m`` so that the ground is positive; empty bins 0). Rows = rings (near -> far), columns =

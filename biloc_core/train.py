@@ -661,8 +661,9 @@ def train(
         if phase == "build" and dd.world > 1:
             dist.barrier()
     windows, _ = window_indices(cache)
-    stat_frames = np.unique(window_indices(plain)[0])  # the real frames (statistics of the feature standardisation)
-    knn_frames = _evenly_spaced(stat_frames, tc.feature_stat_frames)  # the validation's feature-retrieval reference
+    # up to feature_stat_frames evenly spaced real frames: the feature standardisation's statistics and the
+    # validation's feature-retrieval reference
+    stat_frames = _evenly_spaced(np.unique(window_indices(plain)[0]), tc.feature_stat_frames)
     if windows.shape[0] < tc.batch_size:
         raise CacheError(f"{windows.shape[0]} training windows; need at least batch_size = {tc.batch_size}")
     t_all, q_all = frame_poses(cache, cfg.data.pose_frame)
@@ -823,7 +824,7 @@ def train(
         if feature_std is not None:
             ep["feature_std"] = feature_std
         if val_cache is not None and tc.val_every and ((epoch + 1) % tc.val_every == 0 or epoch + 1 == tc.epochs):
-            ep.update(validate(module.model, val_cache, cfg, tc.seed, (plain, knn_frames)))
+            ep.update(validate(module.model, val_cache, cfg, tc.seed, (plain, stat_frames)))
         improved = "val_mean_t_m" in ep and ep["val_mean_t_m"] < best
         if improved:
             best = ep["val_mean_t_m"]

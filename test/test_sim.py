@@ -11,6 +11,7 @@ import yaml
 
 from biloc_core.bags.poses import read_pose_track, read_static_transforms
 from biloc_core.bags.reader import iter_clouds, open_bag, topics
+from biloc_core.evaluate import seen_mask
 from biloc_core.geometry import quat_from_euler, quat_to_matrix
 from biloc_core.sensors import SENSORS, measure_ring_elevations
 from biloc_core.sim import materials as mats
@@ -325,19 +326,17 @@ def test_seeds_separate_district_and_drives(world):
 
 
 def _share_seen(plan, refs) -> float:
-    """Share of a plan's recorded sweeps with a pose of ``refs`` within 5 m and 30 deg heading."""
+    """Share of a plan's recorded sweeps that evaluation would call seen (``seen_mask``) against ``refs``' sweeps."""
 
     def poses(p):
         tr, s = p.trajectory, p.sweep_starts
-        return np.stack([np.interp(s, tr.t, tr.xy[:, 0]), np.interp(s, tr.t, tr.xy[:, 1])], 1), np.interp(
-            s, tr.t, tr.yaw
-        )
+        xy = np.stack([np.interp(s, tr.t, tr.xy[:, 0]), np.interp(s, tr.t, tr.xy[:, 1]), np.zeros(s.size)], 1)
+        yaw = np.interp(s, tr.t, tr.yaw)
+        return xy, quat_from_euler(np.zeros_like(yaw), np.zeros_like(yaw), yaw)
 
-    xy, yaw = poses(plan)
-    rxy, ryaw = (np.concatenate(v) for v in zip(*(poses(r) for r in refs), strict=True))
-    near = np.linalg.norm(xy[:, None] - rxy[None], axis=2) < 5.0
-    turn = np.abs((yaw[:, None] - ryaw[None] + np.pi) % (2 * np.pi) - np.pi) < np.radians(30.0)
-    return float((near & turn).any(axis=1).mean())
+    t, q = poses(plan)
+    t_ref, q_ref = (np.concatenate(v) for v in zip(*(poses(r) for r in refs), strict=True))
+    return float(seen_mask(t, q, t_ref, q_ref).mean())
 
 
 def test_training_drives_repeat_their_places_and_test_drives_add_novel_ones(world):
