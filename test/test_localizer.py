@@ -124,6 +124,16 @@ def test_pose_normalisation_round_trip(model) -> None:
         model.denormalize_poses(x)
 
 
+def test_pose_statistics_keep_a_flat_axis_in_metres() -> None:
+    # sim-town's poses lie on z = 0; an augmented copy lowered by 0.8 m must stay a small target, not 800 std.
+    t = np.array([[0.0, 0.0, 0.0], [100.0, 50.0, 0.0], [200.0, -50.0, 0.0], [300.0, 0.0, 0.0]])
+    stats = PoseStats.from_translations(t)
+    assert stats.std[2] == 1.0 and stats.std[0] == pytest.approx(np.std(t[:, 0]))
+    x = stats.encode(np.array([150.0, 0.0, -0.8]), np.array([1.0, 0.0, 0.0, 0.0]))
+    assert x[2] == pytest.approx(-0.8)
+    assert PoseStats.from_translations(t, min_std=0.5).std[2] == 0.5
+
+
 def test_torch_quaternion_log_exp_match_numpy() -> None:
     rng = np.random.default_rng(1)
     q = geometry.quat_normalize(rng.normal(size=(20, 4)))

@@ -34,8 +34,13 @@ class PoseStats:
         object.__setattr__(self, "std", std)
 
     @classmethod
-    def from_translations(cls, t: np.ndarray, min_std: float = 1e-3) -> PoseStats:
-        """Statistics of translations (N, 3) metres; stds below ``min_std`` m are raised to it (a static axis)."""
+    def from_translations(cls, t: np.ndarray, min_std: float = 1.0) -> PoseStats:
+        """Statistics of translations (N, 3) metres; stds below ``min_std`` m are raised to it.
+
+        The floor keeps an axis that barely moves (z on flat ground: std 0) in metres. With a tiny floor, a
+        centimetre of z (an augmented copy lowered by up to 1 m, a kerb in a real drive) would become a target of
+        hundreds of standard deviations, and the decoder's x0 clip would pin z to millimetres of the mean.
+        """
         t = geometry.as_f64(t).reshape(-1, 3)
         if t.shape[0] == 0:
             raise PoseError("cannot compute pose statistics of zero poses")
