@@ -53,17 +53,27 @@ class DataSection:
             raise ConfigError(f"data.pose_frame must be one of {POSE_FRAMES}; found {self.pose_frame!r}")
 
 
+#: ``model.prediction`` values (the same as ``biloc_core.diffusion.PREDICTIONS``, which checks model files).
+PREDICTIONS = ("eps", "x0")
+
+
 @dataclass
 class ModelSection:
     """Model preset (``biloc_core.models.registry``) and its overrides; decoder sampling settings: DDIM steps, K
     hypotheses and ``x0_clip`` (c > 0 clamps each DDIM x0 estimate to c training standard deviations and valid
-    rotations; 0 = off, DiffLoc; :mod:`biloc_core.diffusion`)."""
+    rotations; 0 = off, DiffLoc; :mod:`biloc_core.diffusion`); ``prediction``: what the denoiser outputs and is
+    trained on, "eps" (the noise, DiffLoc) or "x0" (the pose; carried in the model file)."""
 
     preset: str = "teacher-tiny"
     overrides: dict[str, Any] = field(default_factory=dict)
     ddim_steps: int = 10
     hypotheses: int = 1
     x0_clip: float = 0.0
+    prediction: str = "eps"
+
+    def __post_init__(self) -> None:
+        if self.prediction not in PREDICTIONS:
+            raise ConfigError(f"model.prediction must be one of {PREDICTIONS}; found {self.prediction!r}")
 
 
 #: ``train.loss_weighting`` values: DiffLoc's uniform weight, or the x0-space floor
@@ -217,6 +227,13 @@ class RunConfig:
     aux: AuxSection = field(default_factory=AuxSection)
     augment: AugmentSection = field(default_factory=AugmentSection)
     eval: EvalSection = field(default_factory=EvalSection)
+
+    def __post_init__(self) -> None:
+        if self.model.prediction == "x0" and self.train.loss_weighting != "uniform":
+            raise ConfigError(
+                f"train.loss_weighting {self.train.loss_weighting!r} weighs a noise loss by its x0 error; with "
+                "model.prediction x0 the loss is already in x0 space: use uniform"
+            )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RunConfig:

@@ -11,6 +11,12 @@ x_next = sqrt(a_next) x0_hat + sqrt(1 - a_next) eps_hat and, at the last step, r
 loop instead returns the previous step's x0_hat at its last step, which wastes one network call; here all S calls
 count. The K hypotheses of a window are sampled as one batch of B * K.
 
+``prediction`` says what the network outputs: "eps" (DiffLoc: the noise) or "x0" (the pose itself). With "x0" the
+network's output is x0_hat and the noise of the update is derived from it, eps_hat = (x_t - sqrt(a_t) x0_hat) /
+sqrt(1 - a_t); the DDIM update is otherwise the same. Training then fits x0 (``Localizer.loss``): an L1 in pose
+space that weighs every timestep by its pose error, where the noise L1 weighs the noisiest steps (the ones only the
+frame feature can resolve) ~13x less than their pose error (t = 99 of T = 100).
+
 ``x0_clip`` = c > 0 (off by default, as in DiffLoc) clamps every step's x0_hat before it is used: the normalised
 translation to [-c, c] (c training standard deviations around the training poses' mean) and each log q component
 to [-pi/2, pi/2] (|log q| = arccos(q_w) <= pi/2 for q_w >= 0, so no valid rotation is cut). This is the
@@ -26,9 +32,10 @@ from dataclasses import dataclass
 
 import torch
 
+from biloc_core.config import PREDICTIONS  # what the denoiser outputs: the noise (DiffLoc) or the clean pose
 from biloc_core.errors import ConfigError
 
-#: eps_hat = fn(x_t (M, N, 6), t (M,) int64) -> (M, N, 6)
+#: eps_hat (or x0_hat, with prediction "x0") = fn(x_t (M, N, 6), t (M,) int64) -> (M, N, 6)
 NoiseFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
@@ -42,6 +49,7 @@ class DiffusionConfig:
     ddim_steps: int = 10
     hypotheses: int = 1
     x0_clip: float = 0.0
+    prediction: str = "eps"
 
     def __post_init__(self) -> None:
         if self.timesteps < 1:
@@ -53,6 +61,7 @@ class DiffusionConfig:
         if self.hypotheses < 1:
             raise ConfigError(f"hypotheses must be >= 1, got {self.hypotheses}")
         x0_bounds(self.x0_clip)  # validates
+        check_prediction(self.prediction)
 
     def to_dict(self) -> dict:
         return {
@@ -62,11 +71,19 @@ class DiffusionConfig:
             "ddim_steps": self.ddim_steps,
             "hypotheses": self.hypotheses,
             "x0_clip": self.x0_clip,
+            "prediction": self.prediction,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> DiffusionConfig:
-        return cls(**d)
+        return cls(**d)  # a file written before ``prediction`` existed predicts eps (the default)
+
+
+def check_prediction(prediction: str) -> str:
+    """``prediction`` if it is one of :data:`PREDICTIONS`, else a ConfigError."""
+    if prediction not in PREDICTIONS:
+        raise ConfigError(f"diffusion prediction must be one of {PREDICTIONS}; found {prediction!r}")
+    return prediction
 
 
 def x0_bounds(clip: float) -> torch.Tensor | None:
@@ -118,14 +135,28 @@ class DiffusionSchedule(torch.nn.Module):
             self.sqrt_alpha_bar, t, x_t.ndim
         )
 
+    def eps_from_x0(self, x_t: torch.Tensor, t: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+        """eps_hat = (x_t - sqrt(a_t) x0) / sqrt(1 - a_t), t (M,) int64: the noise that x0 implies at x_t."""
+        return (x_t - self._coef(self.sqrt_alpha_bar, t, x_t.ndim) * x0) / self._coef(
+            self.sqrt_one_minus_alpha_bar, t, x_t.ndim
+        )
+
     def ddim_sample(
-        self, noise_fn: NoiseFn, x_init: torch.Tensor, steps: int, clip: torch.Tensor | None = None
+        self,
+        noise_fn: NoiseFn,
+        x_init: torch.Tensor,
+        steps: int,
+        clip: torch.Tensor | None = None,
+        prediction: str = "eps",
     ) -> torch.Tensor:
         """Deterministic DDIM (eta = 0) from x_init = x_T (M, N, 6); returns the final x0_hat (M, N, 6).
 
-        ``noise_fn`` is called exactly ``steps`` times; the last call's x0 estimate is the result. ``clip``: None or
-        (6,) bounds b >= 0 (:func:`x0_bounds`): every x0 estimate is clamped to [-b, b] before it is used.
+        ``noise_fn`` is called exactly ``steps`` times; the last call's x0 estimate is the result. Its output is
+        eps_hat (``prediction`` "eps") or x0_hat ("x0"; eps_hat then comes from :meth:`eps_from_x0` of the
+        unclamped x0_hat). ``clip``: None or (6,) bounds b >= 0 (:func:`x0_bounds`): every x0 estimate is clamped
+        to [-b, b] before it is used.
         """
+        x0_out = check_prediction(prediction) == "x0"
         lo = hi = None
         if clip is not None:
             hi = clip.to(device=x_init.device, dtype=x_init.dtype)
@@ -136,8 +167,12 @@ class DiffusionSchedule(torch.nn.Module):
         m = x_init.shape[0]
         for i, time in enumerate(times):
             t = torch.full((m,), time, dtype=torch.long, device=x_init.device)
-            eps = noise_fn(x, t)
-            x0 = self.predict_x0(x, t, eps)
+            if x0_out:
+                x0 = noise_fn(x, t)
+                eps = self.eps_from_x0(x, t, x0)
+            else:
+                eps = noise_fn(x, t)
+                x0 = self.predict_x0(x, t, eps)
             if hi is not None:
                 x0 = torch.clamp(x0, lo, hi)
             if i + 1 < len(times):

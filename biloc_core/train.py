@@ -74,6 +74,7 @@ def model_config_from(cfg: RunConfig) -> ModelConfig:
     merged["diffusion"]["ddim_steps"] = cfg.model.ddim_steps
     merged["diffusion"]["hypotheses"] = cfg.model.hypotheses
     merged["diffusion"]["x0_clip"] = cfg.model.x0_clip
+    merged["diffusion"]["prediction"] = cfg.model.prediction
     return ModelConfig.from_dict(merged)
 
 
@@ -381,6 +382,8 @@ def timestep_weights(model: Localizer, t: torch.Tensor, weighting: str) -> torch
         return None
     if weighting != "x0_floor":
         raise ConfigError(f"train.loss_weighting must be one of {LOSS_WEIGHTINGS}; found {weighting!r}")
+    if model.prediction == "x0":
+        raise ConfigError("train.loss_weighting x0_floor is for a noise loss; a model predicting x0 needs uniform")
     a = model.schedule.alpha_bar[t]
     return torch.sqrt((1.0 - a) / a).clamp_min(1.0)
 
@@ -409,20 +412,19 @@ def localization_loss(
     if s > 1:
         feats, poses = feats.repeat_interleave(s, dim=0), poses.repeat_interleave(s, dim=0)
     x0 = poses.to(feats.dtype)
-    eps_hat = model.denoiser(model.schedule.q_sample(x0, t, noise.to(x0.dtype)), t, feats)
-    eps_hat = eps_hat.float()
-    noise = noise.float()
     w = timestep_weights(model, t, weighting)
+    out = model.denoiser(model.schedule.q_sample(x0, t, noise.to(x0.dtype)), t, feats).float()
+    name, target = model.target(x0.float(), noise.float())
     if w is None:
-        noise_l1 = F.l1_loss(eps_hat, noise)
-        delta_l1 = F.l1_loss(eps_hat[:, 1:] - eps_hat[:, :-1], noise[:, 1:] - noise[:, :-1])
-        return {"loss": noise_l1 + delta_l1, "noise_l1": noise_l1, "delta_l1": delta_l1}
-    per_noise = (eps_hat - noise).abs().mean(dim=(1, 2))
-    per_delta = ((eps_hat[:, 1:] - eps_hat[:, :-1]) - (noise[:, 1:] - noise[:, :-1])).abs().mean(dim=(1, 2))
-    w = w.to(per_noise)
-    loss = (w * (per_noise + per_delta)).mean()
+        target_l1 = F.l1_loss(out, target)
+        delta_l1 = F.l1_loss(out[:, 1:] - out[:, :-1], target[:, 1:] - target[:, :-1])
+        return {"loss": target_l1 + delta_l1, name: target_l1, "delta_l1": delta_l1}
+    per_target = (out - target).abs().mean(dim=(1, 2))
+    per_delta = ((out[:, 1:] - out[:, :-1]) - (target[:, 1:] - target[:, :-1])).abs().mean(dim=(1, 2))
+    w = w.to(per_target)
+    loss = (w * (per_target + per_delta)).mean()
     # the unweighted terms are logged as before, so runs with and without weighting compare
-    return {"loss": loss, "noise_l1": per_noise.mean().detach(), "delta_l1": per_delta.mean().detach()}
+    return {"loss": loss, name: per_target.mean().detach(), "delta_l1": per_delta.mean().detach()}
 
 
 class TrainModule(nn.Module):

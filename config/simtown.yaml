@@ -47,6 +47,7 @@ model:
   ddim_steps: 10
   hypotheses: 1
   x0_clip: 3.0                       # DDIM x0 clamp (3 training stds; rotations kept valid): see below
+  prediction: eps                    # the denoiser outputs the noise (DiffLoc); x0: the pose (docs/training.md)
 train:
   stage: teacher
   epochs: 20

@@ -166,6 +166,30 @@ def test_fuse_runtime_again_rebuilds_or_removes_the_decode_call() -> None:
         assert _rel(before, dm.decode_window(window, steps=2, k=1, x_init=x_init)) <= 1e-5
 
 
+def test_x0_prediction_carries_into_the_deploy_file_and_its_c_decode(tmp_path) -> None:
+    model = _briefly_trained("biloc-t")
+    cfg = get_config("biloc-t")
+    cfg = replace(cfg, diffusion=replace(cfg.diffusion, prediction="x0"))
+    x0_model = build_model(cfg).eval()
+    x0_model.load_state_dict(model.state_dict())  # the same weights, their output read as the pose
+    path = tmp_path / "biloc-t.deploy.safetensors"
+    export_deploy(x0_model, replace(_info("biloc-t"), model=cfg), path)
+    dm, info = load_deploy(path)
+    assert info.model.diffusion.prediction == "x0" and dm.prediction == "x0"
+    assert isinstance(dm.kernel_decode, _KernelDecode)
+    gen = torch.Generator().manual_seed(8)
+    window = torch.randn(2, 3, model.feature_dim, generator=gen)
+    x_init = torch.randn(2, 2, 3, 6, generator=gen)
+    with torch.inference_mode():
+        one = [m.decode_window(window, steps=1, k=2, x_init=x_init) for m in (x0_model, dm, model)]
+        three = [m.decode_window(window, steps=3, k=2, x_init=x_init) for m in (x0_model, dm)]
+        # one step returns the head's output itself: the pose, not (x_T - sqrt(1 - a) eps) / sqrt(a)
+        head = x0_model.denoiser(x_init.reshape(4, 3, 6), torch.full((4,), 99), window.repeat_interleave(2, 0))
+    assert _rel(one[0], one[1]) <= 1e-5 and _rel(three[0], three[1]) <= 1e-3
+    assert _rel(one[1], head.reshape(one[1].shape)) <= 1e-5
+    assert _rel(one[1], one[2]) > 0.1  # the eps model's decode of the same weights is another pose
+
+
 def test_x0_clip_and_feature_standardisation_carry_into_the_deploy_file(tmp_path) -> None:
     model = _briefly_trained("biloc-t")
     cfg = get_config("biloc-t")

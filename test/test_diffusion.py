@@ -61,6 +61,33 @@ def test_ddim_oracle_returns_x0(steps: int) -> None:
     assert (out - x0).abs().max().item() < 1e-5
 
 
+@pytest.mark.parametrize("clip", [0.0, 3.0])
+def test_ddim_x0_prediction_runs_the_chain_the_noise_prediction_implies(clip: float) -> None:
+    """A network that outputs x0_hat gives the same chain as one that outputs the eps_hat that x0_hat implies."""
+    s = DiffusionSchedule()
+    g = torch.Generator().manual_seed(3)
+    x_t = torch.randn(4, 3, 6, generator=g)
+    target = 4.0 * torch.randn(4, 3, 6, generator=g)  # partly outside the clip: the clamp must act the same
+    bounds = x0_bounds(clip)
+
+    def x0_net(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return target * (1.0 + 0.01 * t.reshape(-1, 1, 1)) + 0.1 * x  # depends on x_t and t
+
+    def eps_net(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return s.eps_from_x0(x, t, x0_net(x, t))
+
+    out_x0 = s.ddim_sample(x0_net, x_t, 10, bounds, prediction="x0")
+    out_eps = s.ddim_sample(eps_net, x_t, 10, bounds)
+    torch.testing.assert_close(out_x0, out_eps, atol=1e-4, rtol=1e-5)
+    # the oracle: a network returning the true x0 recovers it in one step or ten
+    x0 = torch.rand(4, 3, 6, generator=g) - 0.5
+    x_99 = s.q_sample(x0, torch.full((4,), 99), torch.randn(4, 3, 6, generator=g))
+    for steps in (1, 10):
+        torch.testing.assert_close(s.ddim_sample(lambda x, t: x0, x_99, steps, prediction="x0"), x0)
+    with pytest.raises(ConfigError, match="prediction"):
+        s.ddim_sample(x0_net, x_t, 10, prediction="v")
+
+
 def test_ddim_uses_last_prediction() -> None:
     """The result is the LAST call's x0 estimate (DiffLoc returned the previous one)."""
     s = DiffusionSchedule()
@@ -116,3 +143,7 @@ def test_config_validation_and_round_trip() -> None:
         DiffusionConfig(x0_clip=float("nan"))
     with pytest.raises(ConfigError, match="betas"):
         DiffusionConfig(beta_start=0.2, beta_end=0.1)
+    assert DiffusionConfig.from_dict({"timesteps": 100}).prediction == "eps"  # files from before the option
+    assert DiffusionConfig.from_dict(DiffusionConfig(prediction="x0").to_dict()).prediction == "x0"
+    with pytest.raises(ConfigError, match="prediction"):
+        DiffusionConfig(prediction="v")

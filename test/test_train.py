@@ -70,6 +70,25 @@ def test_localization_loss_equals_the_models_loss() -> None:
     mine = localization_loss(model, feats, poses, t, noise)
     for k in ("loss", "noise_l1", "delta_l1"):
         assert mine[k].item() == pytest.approx(ref[k].item(), abs=1e-7)
+    # predicting x0: both fit the poses with the same two L1 terms
+    model.prediction = "x0"
+    ref = model.loss({"poses": poses, "features": feats}, generator=torch.Generator().manual_seed(5))
+    mine = localization_loss(model, feats, poses, t, noise)
+    with torch.no_grad():
+        x0_hat = model.denoiser(model.schedule.q_sample(poses, t, noise), t, feats)
+    assert "noise_l1" not in mine and mine["x0_l1"].item() == pytest.approx((x0_hat - poses).abs().mean().item())
+    delta = (x0_hat.diff(dim=1) - poses.diff(dim=1)).abs().mean().item()
+    assert mine["delta_l1"].item() == pytest.approx(delta, rel=1e-6)
+    for k in ("loss", "x0_l1", "delta_l1"):
+        assert mine[k].item() == pytest.approx(ref[k].item(), abs=1e-7)
+    with pytest.raises(ConfigError, match="uniform"):
+        localization_loss(model, feats, poses, t, noise, "x0_floor")
+    with pytest.raises(ConfigError, match="uniform"):
+        RunConfig.from_dict(tiny_recipe(["unused"])).with_overrides(
+            ["model.prediction=x0", "train.loss_weighting=x0_floor"]
+        )
+    with pytest.raises(ConfigError, match="model.prediction"):
+        RunConfig.from_dict(tiny_recipe(["unused"])).with_overrides(["model.prediction=v"])
 
 
 def test_window_noise_depends_only_on_seed_epoch_and_window() -> None:

@@ -561,7 +561,8 @@ def _fuse_trunks(model: nn.Module) -> None:
 class _KernelDecode(nn.Module):
     """A localizer's whole DDIM decode as ONE C call (:class:`biloc_core.kernels.DecoderPlan`): for every step the
     harmonic pose embedding, the (cached) time embedding, the input projection of [pose, time, feature, flag], the
-    binary trunk, the real head and the DDIM update (the last step returns its x0, as
+    binary trunk, the real head (the noise, or the pose with the localizer's ``prediction`` "x0") and the DDIM
+    update (the last step returns its x0, as
     :meth:`~biloc_core.diffusion.DiffusionSchedule.ddim_sample`). ``forward(z (M, N, D), x_T (M, N, 6), steps)``
     -> x0 (M, N, 6) float32.
 
@@ -583,7 +584,7 @@ class _KernelDecode(nn.Module):
         with torch.no_grad():
             real = {
                 "freqs": den.pose_embed.freqs, "time_dim": den.time_embed.out_dim, "feat": den.feature_dim,
-                "pivot_flag": bool(den.pivot_flag),
+                "pivot_flag": bool(den.pivot_flag), "predict_x0": int(localizer.prediction == "x0"),
                 "w_in": den.input_proj.weight, "b_in": den.input_proj.bias,
                 "w_h1": lin1.weight, "b_h1": lin1.bias, "ln_g": ln.weight, "ln_b": ln.bias, "ln_eps": ln.eps,
                 "w_h2": lin2.weight, "b_h2": lin2.bias,

@@ -663,10 +663,10 @@ class TransformerPlan:
 
 #: Fields of the real parts of :class:`DecoderPlan`, in the order of the C core's ``BK_DEC_*`` enum.
 DEC_FIELDS: tuple[str, ...] = (
-    "d", "feat", "n_freqs", "time_dim", "hidden", "pivot_flag", "freqs", "w_in", "b_in", "w_h1", "b_h1", "ln_g",
-    "ln_b", "ln_eps", "w_h2", "b_h2",
+    "d", "feat", "n_freqs", "time_dim", "hidden", "pivot_flag", "predict_x0", "freqs", "w_in", "b_in", "w_h1", "b_h1",
+    "ln_g", "ln_b", "ln_eps", "w_h2", "b_h2",
 )  # fmt: skip
-_DEC_INTS = frozenset({"d", "feat", "n_freqs", "time_dim", "hidden", "pivot_flag"})
+_DEC_INTS = frozenset({"d", "feat", "n_freqs", "time_dim", "hidden", "pivot_flag", "predict_x0"})
 POSE_DIM = 6
 
 
@@ -678,7 +678,9 @@ class DecoderPlan:
     (d, in_dim) and ``b_in`` (d,) of the input projection (in_dim = 6 (2F + 1) + time_dim + feat + pivot_flag, the
     [pose embedding, time embedding, feature, flag] order), the head ``w_h1`` (hidden, d), ``b_h1``, ``ln_g``,
     ``ln_b`` (hidden,), ``ln_eps`` (float), ``w_h2`` (6, hidden), ``b_h2`` (6,), and the integers ``feat``,
-    ``time_dim``, ``pivot_flag`` (0 / 1). The weights are stored transposed (input-major) for the C loops.
+    ``time_dim``, ``pivot_flag`` (0 / 1), and ``predict_x0`` (optional, default 0: the head outputs the noise; 1: the
+    pose x0, from which each step derives the noise). The weights are stored transposed (input-major) for the C
+    loops.
     """
 
     def __init__(self, trunk: TransformerPlan, real: dict[str, Any]):
@@ -692,7 +694,11 @@ class DecoderPlan:
         f_, td, feat, flag = freqs.size, int(real["time_dim"]), int(real["feat"]), int(bool(real["pivot_flag"]))
         hidden = int(np.shape(real["w_h1"])[0])
         in_dim = POSE_DIM * (2 * f_ + 1) + td + feat + flag
+        pred = int(real.get("predict_x0", 0))
+        if pred not in (0, 1):
+            raise KernelError(f"decoder: predict_x0 must be 0 or 1, found {pred}")
         ints = {"d": d, "feat": feat, "n_freqs": f_, "time_dim": td, "hidden": hidden, "pivot_flag": flag}
+        ints["predict_x0"] = pred
         shapes = {
             "freqs": (f_,), "w_in": (d, in_dim), "b_in": (d,), "w_h1": (hidden, d), "b_h1": (hidden,),
             "ln_g": (hidden,), "ln_b": (hidden,), "ln_eps": (), "w_h2": (POSE_DIM, hidden), "b_h2": (POSE_DIM,),

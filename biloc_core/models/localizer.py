@@ -2,7 +2,8 @@
 
 Online use encodes each scan ONCE (``encode``) and decodes a window of three cached features (``decode``): frames
 oldest -> newest, the newest frame's pose is the output. Training uses ``loss`` (DiffLoc's: L1 between predicted
-and true noise over all frames + L1 between their frame-to-frame differences).
+and true noise over all frames + L1 between their frame-to-frame differences; with ``prediction`` "x0" the same
+two L1 terms on the predicted and true poses, :mod:`biloc_core.diffusion`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from biloc_core.diffusion import DiffusionSchedule, x0_bounds
+from biloc_core.diffusion import DiffusionSchedule, check_prediction, x0_bounds
 from biloc_core.errors import ConfigError
 from biloc_core.models.denoiser import POSE_DIM, PoseDenoiser
 from biloc_core.models.poses import PoseStats
@@ -26,8 +27,8 @@ class Localizer(nn.Module):
     """backbone: (N, C, H, W) -> (N, D) with attribute ``feature_dim``; denoiser: :class:`PoseDenoiser`.
 
     ``ddim_steps`` and ``hypotheses`` are the decode defaults (10 / 1 for Oxford, 15 for NCLT); ``x0_clip`` the
-    DDIM x0 clamp (0 = off; :mod:`biloc_core.diffusion`). ``pose_stats`` (set
-    by training or by loading a model file) de-normalises the decoded poses.
+    DDIM x0 clamp (0 = off; :mod:`biloc_core.diffusion`); ``prediction`` what the denoiser outputs ("eps", DiffLoc,
+    or "x0"). ``pose_stats`` (set by training or by loading a model file) de-normalises the decoded poses.
     """
 
     def __init__(
@@ -38,6 +39,7 @@ class Localizer(nn.Module):
         ddim_steps: int = 10,
         hypotheses: int = 1,
         x0_clip: float = 0.0,
+        prediction: str = "eps",
     ) -> None:
         super().__init__()
         self.backbone = backbone
@@ -46,6 +48,7 @@ class Localizer(nn.Module):
         self.ddim_steps = int(ddim_steps)
         self.hypotheses = int(hypotheses)
         self.x0_clip = float(x0_clip)
+        self.prediction = check_prediction(prediction)
         self.pose_stats: PoseStats | None = None
 
     @property
@@ -71,7 +74,9 @@ class Localizer(nn.Module):
         """
         steps = self.ddim_steps if steps is None else int(steps)
         z, x = self.window_start(features, k, generator, x_init)
-        x0 = self.schedule.ddim_sample(lambda xt, t: self.denoiser(xt, t, z), x, steps, x0_bounds(self.x0_clip))
+        x0 = self.schedule.ddim_sample(
+            lambda xt, t: self.denoiser(xt, t, z), x, steps, x0_bounds(self.x0_clip), self.prediction
+        )
         return x0.reshape(features.shape[0], -1, WINDOW, POSE_DIM)
 
     def window_start(
@@ -150,8 +155,9 @@ class Localizer(nn.Module):
         early steps reappear as extra noise in x_t, which the network then meets outside the N(0, I) it was trained
         on. The exact noise predictor of a pose that the features determine is the same for any noise scale.
         c = 0 (default) is DiffLoc's loss and draws nothing extra.
-        Returns {"loss", "noise_l1", "delta_l1", "features" (B, 3, D)}:
-        loss = mean|eps_hat - eps| + mean|diff(eps_hat) - diff(eps)| (frame-to-frame differences along the window).
+        Returns {"loss", "noise_l1" (or "x0_l1"), "delta_l1", "features" (B, 3, D)}:
+        loss = mean|eps_hat - eps| + mean|diff(eps_hat) - diff(eps)| (frame-to-frame differences along the window);
+        with ``prediction`` "x0" the same on the output x0_hat and the true x0 (:meth:`target`).
         """
         poses = batch["poses"]
         feats = batch["features"] if "features" in batch else self.window_features(batch["images"])
@@ -174,10 +180,16 @@ class Localizer(nn.Module):
         if noise_scale > 0:
             u = torch.rand((m, 1, 1), generator=generator, device=x0.device, dtype=x0.dtype)
             noise = noise * (1.0 + float(noise_scale) * u)
-        eps_hat = self.denoiser(self.schedule.q_sample(x0, t, noise), t, z)
-        noise_l1 = F.l1_loss(eps_hat, noise)
-        delta_l1 = F.l1_loss(eps_hat[:, 1:] - eps_hat[:, :-1], noise[:, 1:] - noise[:, :-1])
-        return {"loss": noise_l1 + delta_l1, "noise_l1": noise_l1, "delta_l1": delta_l1, "features": feats}
+        out = self.denoiser(self.schedule.q_sample(x0, t, noise), t, z)
+        name, target = self.target(x0, noise)
+        target_l1 = F.l1_loss(out, target)
+        delta_l1 = F.l1_loss(out[:, 1:] - out[:, :-1], target[:, 1:] - target[:, :-1])
+        return {"loss": target_l1 + delta_l1, name: target_l1, "delta_l1": delta_l1, "features": feats}
+
+    def target(self, x0: torch.Tensor, noise: torch.Tensor) -> tuple[str, torch.Tensor]:
+        """What the denoiser is trained to output for clean poses x0 diffused with ``noise`` (both (M, 3, 6)), and
+        the name its L1 is logged under: ("noise_l1", noise) for prediction "eps", ("x0_l1", x0) for "x0"."""
+        return ("x0_l1", x0) if self.prediction == "x0" else ("noise_l1", noise)
 
     # --- pose (de)normalisation -------------------------------------------------------------------------------
 

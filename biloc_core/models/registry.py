@@ -274,5 +274,11 @@ def build_model(cfg: ModelConfig) -> Localizer:
     df = cfg.diffusion
     schedule = DiffusionSchedule(df.timesteps, df.beta_start, df.beta_end)
     return Localizer(
-        backbone, denoiser, schedule, ddim_steps=df.ddim_steps, hypotheses=df.hypotheses, x0_clip=df.x0_clip
+        backbone,
+        denoiser,
+        schedule,
+        ddim_steps=df.ddim_steps,
+        hypotheses=df.hypotheses,
+        x0_clip=df.x0_clip,
+        prediction=df.prediction,
     )

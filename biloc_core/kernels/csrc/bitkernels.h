@@ -270,10 +270,13 @@ int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, si
  *     h   = W_in u + b_in  (summed as ((b_in + W_z z_r + W_flag flag_r) + W_time temb_s) + W_harm [sin, cos, x],
  *           each part in input order: equal to one GEMV up to the rounding of the sum order; flag_r = [i == 0])
  *     h   = the binary trunk (bk_transformer_f32 on the M sequences)
- *     eps = W_h2 ReLU(LayerNorm(W_h1 h + b_h1)) + b_h2                     (LayerNorm as bk_msmha's: moments in double)
- *     x0  = (x - c0_s eps) / c1_s;  s < S - 1: x = c2_s x0 + c3_s eps       (c = coef[s]: sqrt(1 - a_t), sqrt(a_t),
+ *     o   = W_h2 ReLU(LayerNorm(W_h1 h + b_h1)) + b_h2                     (LayerNorm as bk_msmha's: moments in double)
+ *     predict_x0 = 0 (the network predicts the noise): eps = o, x0 = (x - c0_s eps) / c1_s
+ *     predict_x0 = 1 (it predicts the pose):           x0 = o,  eps = (x - c1_s x0) / c0_s
+ *     s < S - 1: x = c2_s x0 + c3_s eps                                     (c = coef[s]: sqrt(1 - a_t), sqrt(a_t),
  *                                                                            sqrt(a_next), sqrt(1 - a_next))
- *           with clip (optional, 6 bounds b_k >= 0): x0_k = x0_k < -b_k ? -b_k : (x0_k > b_k ? b_k : x0_k) first
+ *           with clip (optional, 6 bounds b_k >= 0): x0_k = x0_k < -b_k ? -b_k : (x0_k > b_k ? b_k : x0_k) first,
+ *           after eps is formed
  *           (torch.clamp's values, NaN passing through)
  * and the result is the last step's x0 (written to x). Real GEMVs are plain C loops (weights stored transposed,
  * input-major, so each output channel's sum runs in input order); every binary product is the trunk's. */
@@ -282,6 +285,7 @@ typedef struct {
     size_t n_layers;                 /* the binary trunk, width d */
     size_t d, feat, n_freqs, time_dim, hidden;
     int pivot_flag;                  /* 1: a flag input (1 on frame 0 of every sequence) follows z */
+    int predict_x0;                  /* 0: the head outputs the noise eps (DiffLoc); 1: the pose x0 */
     const float *freqs;              /* n_freqs */
     const float *w_in_t, *b_in;      /* (in_dim, d) with in_dim = 6 (2F + 1) + time_dim + feat + pivot_flag; d */
     const float *w_h1_t, *b_h1;      /* (d, hidden); hidden */
@@ -297,8 +301,8 @@ int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M
                        const float *temb, const float *coef, const float *clip, float *taps, int path);
 /* Flat description of the real parts: table = {BK_DEC_FIELDS, then the BK_DEC_* values}; float fields are offsets
  * into f (nf floats), LNEPS the offset of one float. The trunk comes from bk_tlayers_from_table. */
-enum { BK_DEC_D, BK_DEC_FEAT, BK_DEC_NFREQ, BK_DEC_TDIM, BK_DEC_HID, BK_DEC_PIVOT, BK_DEC_FREQS, BK_DEC_WIN,
-       BK_DEC_BIN, BK_DEC_WH1, BK_DEC_BH1, BK_DEC_LNG, BK_DEC_LNB, BK_DEC_LNEPS, BK_DEC_WH2, BK_DEC_BH2,
+enum { BK_DEC_D, BK_DEC_FEAT, BK_DEC_NFREQ, BK_DEC_TDIM, BK_DEC_HID, BK_DEC_PIVOT, BK_DEC_PRED, BK_DEC_FREQS,
+       BK_DEC_WIN, BK_DEC_BIN, BK_DEC_WH1, BK_DEC_BH1, BK_DEC_LNG, BK_DEC_LNB, BK_DEC_LNEPS, BK_DEC_WH2, BK_DEC_BH2,
        BK_DEC_FIELDS };
 int bk_decoder_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const bk_tlayer *layers,
                           size_t n_layers, bk_decoder *out);

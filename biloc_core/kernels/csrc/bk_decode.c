@@ -115,6 +115,7 @@ static size_t bk_decoder_in_dim(const bk_decoder *dec) {
 
 static int bk_decoder_valid(const bk_decoder *dec) {
     return dec && dec->layers && dec->n_layers >= 1 && dec->n_layers <= 256 && dec->d == dec->layers[0].d &&
+           (dec->predict_x0 == 0 || dec->predict_x0 == 1) &&
            dec->hidden > 0 && dec->freqs && dec->w_in_t && dec->b_in && dec->w_h1_t && dec->b_h1 && dec->ln_g &&
            dec->ln_b && dec->w_h2_t && dec->b_h2;
 }
@@ -185,9 +186,16 @@ int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M
         }
         bk_gemm_acc(y + T * hid, T, hid, hid, dec->w_h2_t, BK_POSE, acc, BK_POSE, p);
         bk_to_float(acc, T * BK_POSE, eps);
-        /* DDIM (eta = 0): x0 = (x - sqrt(1 - a_t) eps) / sqrt(a_t); then x = sqrt(a_n) x0 + sqrt(1 - a_n) eps */
+        /* DDIM (eta = 0): x0 = (x - sqrt(1 - a_t) eps) / sqrt(a_t) (or the head's x0, and eps = (x - sqrt(a_t) x0) /
+         * sqrt(1 - a_t)); then x = sqrt(a_n) x0 + sqrt(1 - a_n) eps */
         for (i = 0; i < T * BK_POSE; ++i) {
-            float x0 = (x[i] - c[0] * eps[i]) / c[1];
+            float x0;
+            if (dec->predict_x0) {
+                x0 = eps[i];
+                eps[i] = (x[i] - c[1] * x0) / c[0];
+            } else {
+                x0 = (x[i] - c[0] * eps[i]) / c[1];
+            }
             if (clip) {
                 const float b = clip[i % BK_POSE];
                 x0 = x0 < -b ? -b : (x0 > b ? b : x0);
@@ -215,13 +223,15 @@ int bk_decoder_from_table(const int64_t *table, size_t n_table, const float *f, 
         table[0] != BK_DEC_FIELDS)
         return BK_ERR_ARG;
     if (t[BK_DEC_D] <= 0 || t[BK_DEC_FEAT] < 0 || t[BK_DEC_NFREQ] < 0 || t[BK_DEC_NFREQ] > 64 || t[BK_DEC_TDIM] < 0 ||
-        t[BK_DEC_HID] <= 0 || (t[BK_DEC_PIVOT] != 0 && t[BK_DEC_PIVOT] != 1))
+        t[BK_DEC_HID] <= 0 || (t[BK_DEC_PIVOT] != 0 && t[BK_DEC_PIVOT] != 1) ||
+        (t[BK_DEC_PRED] != 0 && t[BK_DEC_PRED] != 1))
         return BK_ERR_ARG;
     memset(out, 0, sizeof(*out));
     d = (size_t)t[BK_DEC_D], feat = (size_t)t[BK_DEC_FEAT], F = (size_t)t[BK_DEC_NFREQ];
     td = (size_t)t[BK_DEC_TDIM], hid = (size_t)t[BK_DEC_HID];
     out->layers = layers, out->n_layers = n_layers, out->d = d, out->feat = feat, out->n_freqs = F;
     out->time_dim = td, out->hidden = hid, out->pivot_flag = (int)t[BK_DEC_PIVOT];
+    out->predict_x0 = (int)t[BK_DEC_PRED];
     in_dim = bk_decoder_in_dim(out);
     ok &= bk_dec_floats(t[BK_DEC_FREQS], F, nf, f, &out->freqs);
     ok &= bk_dec_floats(t[BK_DEC_WIN], in_dim * d, nf, f, &out->w_in_t);

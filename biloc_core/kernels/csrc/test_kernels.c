@@ -841,9 +841,11 @@ static void ref_decode(const bk_decoder *dec, const float *w_in, const float *w_
             for (j = 0; j < 6; ++j) eps[r * 6 + j] = (float)acc[j];
         }
         for (j = 0; j < T * 6; ++j) {
-            float x0 = (x[j] - c[0] * eps[j]) / c[1];
+            const float o = eps[j]; /* the head's output: the noise, or with predict_x0 the pose */
+            const float e = dec->predict_x0 ? (x[j] - c[1] * o) / c[0] : o;
+            float x0 = dec->predict_x0 ? o : (x[j] - c[0] * o) / c[1];
             if (clip) x0 = fminf(fmaxf(x0, -clip[j % 6]), clip[j % 6]); /* finite values: the same as the core's */
-            x[j] = s + 1 < S ? c[2] * x0 + c[3] * eps[j] : x0;
+            x[j] = s + 1 < S ? c[2] * x0 + c[3] * e : x0;
         }
     }
     free(h), free(u), free(y1), free(y2), free(eps), free(base), free(tp), free(acc);
@@ -862,7 +864,8 @@ static void test_decode(int path) {
     const size_t heads = rnd_in(1, 3), dh = rnd_in(3, 16), d = heads * dh, F = d * rnd_in(1, 2);
     const size_t M = rnd_in(1, 4), N = rnd_in(1, 4), T = M * N, S = rnd_in(1, 4), nf = rnd_in(0, 4);
     const size_t td = rnd_in(0, 9), feat = rnd_in(0, 20), hid = rnd_in(2, 17);
-    const int pivot = (int)(rnd() & 1);
+    static int calls = 0;
+    const int pivot = (int)(rnd() & 1), predict_x0 = calls++ & 1; /* both outputs on every path */
     const size_t P = 6 * (2 * nf + 1), in_dim = P + td + feat + (size_t)pivot;
     bk_tlayer layers[NL];
     tl_lin lins[NL][6];
@@ -891,14 +894,15 @@ static void test_decode(int path) {
     for (li = 0; li < NL; ++li) make_layer(&layers[li], lins[li], vecs[li], d, heads, F, (int)(rnd() & 1), 0);
     memset(&dec, 0, sizeof(dec));
     dec.layers = layers, dec.n_layers = NL, dec.d = d, dec.feat = feat, dec.n_freqs = nf, dec.time_dim = td;
-    dec.hidden = hid, dec.pivot_flag = pivot, dec.freqs = freqs, dec.w_in_t = wt_in, dec.b_in = b_in;
-    dec.w_h1_t = wt_h1, dec.b_h1 = b_h1, dec.ln_g = g, dec.ln_b = lb, dec.ln_eps = 1e-5f, dec.w_h2_t = wt_h2;
-    dec.b_h2 = b_h2;
+    dec.hidden = hid, dec.pivot_flag = pivot, dec.predict_x0 = predict_x0, dec.freqs = freqs, dec.w_in_t = wt_in;
+    dec.b_in = b_in, dec.w_h1_t = wt_h1, dec.b_h1 = b_h1, dec.ln_g = g, dec.ln_b = lb, dec.ln_eps = 1e-5f;
+    dec.w_h2_t = wt_h2, dec.b_h2 = b_h2;
     memcpy(xr, x, 4 * T * 6), memcpy(x1, x, 4 * T * 6), memcpy(xin, x, 4 * T * 6);
     CHECK(bk_ddim_decode_f32(&dec, z, x, M, N, S, temb, coef, clip, taps, path) == BK_OK, "decode run");
     ref_decode(&dec, w_in, w_h1, w_h2, z, xr, M, N, S, temb, coef, clip, path);
     CHECK(memcmp(x, xr, 4 * T * 6) == 0, "decode path=%s M=%zu N=%zu S=%zu d=%zu F=%zu feat=%zu time=%zu hid=%zu "
-          "pivot=%d: not bit-equal to the reference", bk_path_name(path), M, N, S, d, nf, feat, td, hid, pivot);
+          "pivot=%d x0=%d: not bit-equal to the reference", bk_path_name(path), M, N, S, d, nf, feat, td, hid, pivot,
+          predict_x0);
     if (clip) {
         int inside = 1;
         for (i = 0; i < T * 6; ++i) inside &= fabsf(x[i]) <= clip[i % 6];
@@ -922,6 +926,7 @@ static void test_decode(int path) {
         table[0] = BK_DEC_FIELDS;
         table[1 + BK_DEC_D] = (int64_t)d, table[1 + BK_DEC_FEAT] = (int64_t)feat, table[1 + BK_DEC_NFREQ] = (int64_t)nf;
         table[1 + BK_DEC_TDIM] = (int64_t)td, table[1 + BK_DEC_HID] = (int64_t)hid, table[1 + BK_DEC_PIVOT] = pivot;
+        table[1 + BK_DEC_PRED] = predict_x0;
         table[1 + BK_DEC_FREQS] = PUTF(freqs, nf), table[1 + BK_DEC_WIN] = PUTF(wt_in, d * in_dim);
         table[1 + BK_DEC_BIN] = PUTF(b_in, d), table[1 + BK_DEC_WH1] = PUTF(wt_h1, hid * d);
         table[1 + BK_DEC_BH1] = PUTF(b_h1, hid), table[1 + BK_DEC_LNG] = PUTF(g, hid);
@@ -937,6 +942,9 @@ static void test_decode(int path) {
         table[1 + BK_DEC_PIVOT] = 2;
         CHECK(bk_decoder_from_table(table, 1 + BK_DEC_FIELDS, fb, at, layers, NL, &parsed) == BK_ERR_ARG,
               "a bad pivot flag accepted");
+        table[1 + BK_DEC_PIVOT] = pivot, table[1 + BK_DEC_PRED] = 2;
+        CHECK(bk_decoder_from_table(table, 1 + BK_DEC_FIELDS, fb, at, layers, NL, &parsed) == BK_ERR_ARG,
+              "a bad prediction flag accepted");
         free(fb);
     }
     { /* a negative or NaN bound is refused */
