@@ -40,7 +40,10 @@ METHOD_PRESETS: dict[str, str] = {
 DEVIATIONS = (
     "CPU scale: the `-t` model presets (widths x 1/8, depths x 1/2), sim-town instead of Oxford / NCLT, batch 16, "
     "far fewer epochs (config/simtown.yaml); the teacher uses the patch stem instead of the ConvStem.",
-    "No DINOv2 weights: the teacher's ViT is trained from scratch, not initialised from DINOv2.",
+    "No DINOv2 weights: the teacher's ViT is trained from scratch, not initialised from DINOv2; as a stand-in "
+    "place signal the teacher (only) trains with a pose-regression head (`train.pose_head_weight` 1).",
+    "x0 prediction: every run's denoiser outputs the pose and is trained with DiffLoc's two L1 terms in pose space "
+    "(`model.prediction: x0`), not DiffLoc's noise L1; DDIM derives the noise from it (docs/training.md).",
     "No static-object mask: sim-town has no semantic labels, so moving objects are not masked out of the range images.",
     "Corrected augmentation labels (`augment.label_mode: consistent`: label R_gt R_aug^T with the translation moved) "
     "instead of DiffLoc's R_aug R_gt with the translation unchanged.",

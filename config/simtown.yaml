@@ -31,6 +31,9 @@
 #   per-channel standardised tokens), noise_samples: 8 (eight (t, noise) draws per window on one encoder pass: the
 #   decoder costs little next to the encoder), and x0_clip: 3 (DDIM's x0 estimates clamped to 3 training stds,
 #   so an undertrained decoder cannot send a pose kilometres off the map).
+# - prediction: x0 (every run, teacher and students alike): the denoiser outputs the pose and training fits it with
+#   DiffLoc's two L1 terms in pose space. On the repeated `small` drives it was the best teacher at 15 epochs
+#   (67.6 m on val_00 against 80.7 m for DiffLoc's noise L1, both with the pose head; docs/training.md).
 name: simtown
 data:
   bags: [../data/simtown-standard/train_00, ../data/simtown-standard/train_01,
@@ -47,7 +50,7 @@ model:
   ddim_steps: 10
   hypotheses: 1
   x0_clip: 3.0                       # DDIM x0 clamp (3 training stds; rotations kept valid): see below
-  prediction: eps                    # the denoiser outputs the noise (DiffLoc); x0: the pose (docs/training.md)
+  prediction: x0                     # the denoiser outputs the pose, not DiffLoc's noise: see below
 train:
   stage: teacher
   epochs: 20
