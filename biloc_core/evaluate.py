@@ -542,6 +542,7 @@ def evaluate_model(
         "hypotheses": k,
         "ddim_steps": steps,
         "x0_clip": model.x0_clip,
+        "prediction": model.prediction,
         "frame": frame,
         "train_bags": list(train_bags or []),
         "seen_rule": {"radius_m": seen_radius_m, "heading_deg": seen_heading_deg},
