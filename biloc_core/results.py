@@ -307,6 +307,12 @@ def build_results(
             ],
             "",
         ]
+    curves = validation_curves(exp, [r["run"] for r in runs])
+    if curves:
+        png = md.parent / f"{md.stem}_validation_curves.png"
+        md.parent.mkdir(parents=True, exist_ok=True)
+        plot_curves(curves, png)
+        text += ["## Validation curves", "", markdown_curves(curves, png.name, digits)]
     if plots:
         text += ["## Trajectory plots", ""]
         text += [f"- {run} / {seq}: [{png.name}]({os.path.relpath(png, md.parent)})" for run, seq, png in plots]
@@ -323,7 +329,65 @@ def build_results(
         "ablation": abl_rows,
         "sequences": seqs,
         "missing": missing,
+        "validation_curves": {run: [list(p) for p in pts] for run, pts in curves.items()},
     }
+
+
+def validation_curves(exp_dir: str | os.PathLike, runs: Sequence[str]) -> dict[str, list[tuple[int, float]]]:
+    """Per run with a ``runs/<run>/metrics.jsonl``: its (epoch, validation mean position error m) of every epoch
+    record that has one, in epoch order (a resumed run repeats an epoch: its last record counts)."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    for run in runs:
+        path = Path(exp_dir) / "runs" / run / "metrics.jsonl"
+        if not path.exists():
+            continue
+        by_epoch: dict[int, float] = {}
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError as err:
+                raise ExperimentError(f"{path}: a line is not JSON: {err}") from err
+            if rec.get("kind") == "epoch" and rec.get("val_mean_t_m") is not None:
+                by_epoch[int(rec["epoch"])] = float(rec["val_mean_t_m"])
+        if by_epoch:
+            out[run] = sorted(by_epoch.items())
+    return out
+
+
+def markdown_curves(curves: dict[str, list[tuple[int, float]]], png: str | None, digits: int = 2) -> str:
+    """Table of the validation curves (epochs, best epoch and error, last error) and a link to their plot."""
+    lines = [
+        "Validation mean position error (m) per epoch, from each run's `runs/<run>/metrics.jsonl` (the validation "
+        "drives, never the test drives; the best epoch's checkpoint is the one evaluated).",
+        "",
+        "| run | epochs | best (epoch) | last |",
+        "|---|---|---|---|",
+    ]
+    for run, pts in curves.items():
+        best = min(pts, key=lambda p: p[1])
+        lines.append(f"| {run} | {len(pts)} | {best[1]:.{digits}f} ({best[0]}) | {pts[-1][1]:.{digits}f} |")
+    if png:
+        lines += ["", f"![validation curves]({png})"]
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(curves: dict[str, list[tuple[int, float]]], png: str | os.PathLike) -> None:
+    """The validation curves as one figure (matplotlib, Agg): error (m) against epoch, one line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for run, pts in curves.items():
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=".", label=run)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("validation mean position error (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
 
 
 def _lambdas(exp: Path, run: str, overrides: Sequence[str]) -> tuple[float, float]:

@@ -329,9 +329,18 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
             truth[run][seq] = (te.mean(), ye.mean())
     (exp / "eval" / "test" / "teacher" / "plots").mkdir()
     (exp / "eval" / "test" / "teacher" / "plots" / "trajectory_test_00.png").write_bytes(b"png")
+    # validation curves: epoch 1 written twice (a resumed run repeats it; the last record counts)
+    curve = [(0, 9.0), (1, 7.0), (1, 6.0), (2, 6.5)]
+    (exp / "runs" / "bhvit_s0").mkdir(parents=True)
+    (exp / "runs" / "bhvit_s0" / "metrics.jsonl").write_text(
+        "\n".join(json.dumps({"kind": "epoch", "epoch": e, "val_mean_t_m": v}) for e, v in curve)
+        + '\n{"kind": "step", "step": 3, "loss": 0.5}\n'
+    )
     md = tmp_path / "docs" / "RESULTS.md"
     costs = {"bhvit-t": {"params_m": 0.05, "ops_g": 0.002, "memory_mb": 0.2, "scan_ops_g": 0.001}}
     res = build_results(exp, md, "abc123", costs)
+    assert res["validation_curves"] == {"bhvit_s0": [[0, 9.0], [1, 6.0], [2, 6.5]]}
+    assert (tmp_path / "docs" / "RESULTS_validation_curves.png").read_bytes()[:4] == b"\x89PNG"
 
     assert res["sequences"] == ["test_00", "test_01"]
     acc = res["accuracy"]
@@ -364,6 +373,7 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     assert "## Feature-use control" in text and "25.00" in text
     assert "](../exp/eval/test/teacher/plots/trajectory_test_00.png)" in text
     assert "| biloc_l1_0.4_l2_0.05 | 0.4 | 0.05 |" in text
+    assert "| bhvit_s0 | 3 | 6.00 (1) | 6.50 |" in text and "(RESULTS_validation_curves.png)" in text
 
 
 def test_results_state_a_failed_pilot(tmp_path) -> None:
