@@ -201,11 +201,16 @@ def model_info_for(
 
 
 def load_model(path: str) -> tuple[Localizer, ModelInfo]:
-    """A localizer (eval mode, pose statistics set) from a training checkpoint (or run directory) or a model file."""
+    """A localizer (eval mode, pose statistics set) from a training checkpoint (or run directory), a model file or a
+    deploy file (``biloc export``: the packed runtime with its C kernels, one kernel thread)."""
+    from biloc_core import deploy
+
     path = resolve_checkpoint(path)
     fmt = _file_format(path)
     if fmt == MODEL_FORMAT:
         return modelfile.load_model(path)
+    if fmt == deploy.FORMAT:
+        return deploy.load_deploy(path)
     ck = load_checkpoint(path)
     info = ModelInfo.from_dict(ck.model_config)
     model = build_model(info.model)

@@ -425,6 +425,16 @@ def test_checkpoint_and_exported_model_file_load_the_same_model(drives, tmp_path
     g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
     torch.testing.assert_close(model.decode(feats, generator=g1), again.decode(feats, generator=g2))
     assert info2.pose_stats == info.pose_stats
+    # the packed deploy file (biloc export) loads through the same call: `biloc evaluate` scores what ships
+    from biloc_core.deploy import export_deploy
+
+    export_deploy(model, info, tmp_path / "m.deploy.safetensors")
+    packed, info3 = load_model(str(tmp_path / "m.deploy.safetensors"))
+    assert info3.pose_stats == info.pose_stats  # (before: "expected format biloc-checkpoint/1")
+    g3 = torch.Generator().manual_seed(0)
+    want = again.decode(feats, generator=g2.manual_seed(0))
+    # the export folds the feature standardisation into the input projection: float rounding over 3 DDIM steps
+    torch.testing.assert_close(packed.decode(feats, generator=g3), want, rtol=2e-3, atol=2e-3)
     # the decoder's feature standardisation was set from the fresh encoder's features (train.feature_standardisation)
     epoch = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if "epoch_time" in x]
     assert epoch[0]["feature_std"] > 0

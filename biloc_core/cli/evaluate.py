@@ -22,7 +22,9 @@ examples:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="training checkpoint, run directory or exported model file")
+    p.add_argument(
+        "--model", required=True, help="training checkpoint, run directory, model file or deploy file (biloc export)"
+    )
     p.add_argument("--bags", nargs="+", required=True, help="test bags (one sequence each)")
     p.add_argument("--train-bags", nargs="+", default=None, help="training bags (seen/novel split and baselines)")
     p.add_argument("--out", required=True, help="output directory")
