@@ -53,8 +53,16 @@ class DataSection:
             raise ConfigError(f"data.pose_frame must be one of {POSE_FRAMES}; found {self.pose_frame!r}")
 
 
-#: ``model.prediction`` values (the same as ``biloc_core.diffusion.PREDICTIONS``, which checks model files).
+#: ``model.prediction`` values: what the denoiser outputs, the noise (DiffLoc) or the clean pose. Model files are
+#: checked against the same values (``biloc_core.diffusion``).
 PREDICTIONS = ("eps", "x0")
+
+
+def check_prediction(prediction: str, what: str = "model.prediction") -> str:
+    """``prediction`` if it is one of :data:`PREDICTIONS`, else a ConfigError naming ``what``."""
+    if prediction not in PREDICTIONS:
+        raise ConfigError(f"{what} must be one of {PREDICTIONS}; found {prediction!r}")
+    return prediction
 
 
 @dataclass
@@ -72,8 +80,7 @@ class ModelSection:
     prediction: str = "eps"
 
     def __post_init__(self) -> None:
-        if self.prediction not in PREDICTIONS:
-            raise ConfigError(f"model.prediction must be one of {PREDICTIONS}; found {self.prediction!r}")
+        check_prediction(self.prediction)
 
 
 #: ``train.loss_weighting`` values: DiffLoc's uniform weight, or the x0-space floor

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import torch
 
-from biloc_core.config import PREDICTIONS  # what the denoiser outputs: the noise (DiffLoc) or the clean pose
+from biloc_core.config import check_prediction as _check_values
 from biloc_core.errors import ConfigError
 
 #: eps_hat (or x0_hat, with prediction "x0") = fn(x_t (M, N, 6), t (M,) int64) -> (M, N, 6)
@@ -80,10 +80,9 @@ class DiffusionConfig:
 
 
 def check_prediction(prediction: str) -> str:
-    """``prediction`` if it is one of :data:`PREDICTIONS`, else a ConfigError."""
-    if prediction not in PREDICTIONS:
-        raise ConfigError(f"diffusion prediction must be one of {PREDICTIONS}; found {prediction!r}")
-    return prediction
+    """``prediction`` if it is one of ``biloc_core.config.PREDICTIONS`` (the run config's values), else a
+    ConfigError."""
+    return _check_values(prediction, "diffusion prediction")
 
 
 def x0_bounds(clip: float) -> torch.Tensor | None:
