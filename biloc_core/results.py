@@ -38,8 +38,6 @@ METHOD_PRESETS: dict[str, str] = {
 }
 
 DEVIATIONS = (
-    "CPU scale: the `-t` model presets (widths x 1/8, depths x 1/2), sim-town instead of Oxford / NCLT, batch 16, "
-    "far fewer epochs (config/simtown.yaml); the teacher uses the patch stem instead of the ConvStem.",
     "No DINOv2 weights: the teacher's ViT is trained from scratch, not initialised from DINOv2; as a stand-in "
     "place signal the teacher (only) trains with a pose-regression head (`train.pose_head_weight` 1).",
     "x0 prediction: every run's denoiser outputs the pose and is trained with DiffLoc's two L1 terms in pose space "
@@ -182,13 +180,17 @@ def markdown_pilot(pilot: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _plan_runs(exp_dir: Path) -> list[dict]:
-    """The test evaluation steps of the stored plan, each with its training run's overrides."""
+def _load_plan(exp_dir: Path) -> dict:
+    """The stored plan (``plan.json``: {"preset", "steps"}); ExperimentError when there is none."""
     path = exp_dir / "plan.json"
     try:
-        plan = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise ExperimentError(f"no experiment plan at {path} (run `biloc experiment paper` first): {err}") from err
+
+
+def _plan_runs(plan: dict) -> list[dict]:
+    """The test evaluation steps of a stored plan, each with its training run's overrides."""
     train = {s["run"]: s for s in plan["steps"] if s["kind"] == "train"}
     tests = [s for s in plan["steps"] if s["kind"] == "evaluate" and s["split"] == "test"]
     return [{**s, "overrides": train[s["run"]]["overrides"] if s["run"] in train else []} for s in tests]
@@ -211,7 +213,8 @@ def build_results(
     """
     exp = Path(exp_dir)
     md = Path(md_path)
-    runs = _plan_runs(exp)
+    plan = _load_plan(exp)
+    runs = _plan_runs(plan)
     by_method: dict[str, list[dict[str, SeqStats]]] = {}
     ablation: list[tuple[str, float, float, dict[str, SeqStats]]] = []
     baselines: dict[str, list[dict[str, SeqStats]]] = {}
@@ -319,7 +322,8 @@ def build_results(
         text.append("")
     if missing:
         text += ["## Missing", "", "Runs without test predictions yet: " + ", ".join(missing) + ".", ""]
-    text += ["## Deviations from the paper", "", *[f"- {d}" for d in DEVIATIONS], ""]
+    deviations = [scale_deviation(exp, plan.get("preset"), runs), *DEVIATIONS]
+    text += ["## Deviations from the paper", "", *[f"- {d}" for d in deviations], ""]
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text("\n".join(text))
     return {
@@ -390,20 +394,56 @@ def plot_curves(curves: dict[str, list[tuple[int, float]]], png: str | os.PathLi
     plt.close(fig)
 
 
-def _lambdas(exp: Path, run: str, overrides: Sequence[str]) -> tuple[float, float]:
-    """aux.lambda1 / aux.lambda2 of a run: its stored config.yaml, else its overrides, else the schema defaults."""
+def _run_values(exp: Path, run: str, overrides: Sequence[str], defaults: dict[str, object]) -> dict[str, object]:
+    """Recipe values of a run, by dotted name: its stored config.yaml, else its plan overrides, else ``defaults``
+    (a default of None: not known)."""
     import yaml
-
-    from biloc_core.config import AuxSection
 
     cfg = exp / "runs" / run / "config.yaml"
     if cfg.exists():
-        aux = (yaml.safe_load(cfg.read_text()) or {}).get("aux", {})
-        return float(aux.get("lambda1", AuxSection.lambda1)), float(aux.get("lambda2", AuxSection.lambda2))
-    l1, l2 = AuxSection.lambda1, AuxSection.lambda2
+        stored = yaml.safe_load(cfg.read_text()) or {}
+        out = {}
+        for name, default in defaults.items():
+            section, key = name.split(".", 1)
+            out[name] = (stored.get(section) or {}).get(key, default)
+        return out
+    out = dict(defaults)
     for o in overrides:
-        if o.startswith("aux.lambda1="):
-            l1 = float(o.split("=", 1)[1])
-        elif o.startswith("aux.lambda2="):
-            l2 = float(o.split("=", 1)[1])
-    return l1, l2
+        name, _, value = o.partition("=")
+        if name in out:
+            out[name] = yaml.safe_load(value)
+    return out
+
+
+def _lambdas(exp: Path, run: str, overrides: Sequence[str]) -> tuple[float, float]:
+    """aux.lambda1 / aux.lambda2 of a run (``_run_values``; schema defaults where neither source has them)."""
+    from biloc_core.config import AuxSection
+
+    v = _run_values(exp, run, overrides, {"aux.lambda1": AuxSection.lambda1, "aux.lambda2": AuxSection.lambda2})
+    return float(v["aux.lambda1"]), float(v["aux.lambda2"])
+
+
+def scale_deviation(exp: Path, preset: str | None, runs: Sequence[dict]) -> str:
+    """The CPU-scale deviation, with the batch and epochs the runs of this plan were trained with.
+
+    ``runs``: the plan's test steps with their training overrides (``_plan_runs``). The values come from each run's
+    stored config.yaml (else its overrides; a run with neither is left out), so the sentence says what was run.
+    """
+    seen: dict[str, set[tuple[int, int]]] = {"teacher": set(), "students": set()}
+    for s in runs:
+        v = _run_values(exp, s["run"], s["overrides"], {"train.batch_size": None, "train.epochs": None})
+        if s["group"] == "ablation" or None in v.values():  # a run neither trained here nor given both values
+            continue
+        seen["teacher" if s["method"] == "teacher" else "students"].add(
+            (int(v["train.batch_size"]), int(v["train.epochs"]))
+        )
+    parts = []
+    for who, vals in seen.items():
+        if vals:
+            parts.append(f"{who}: " + ", ".join(f"batch {b}, {e} epochs" for b, e in sorted(vals)))
+    where = f"sim-town `{preset}`" if preset else "sim-town"
+    trained = f" ({'; '.join(parts)}; the paper: batch 50, 200 epochs)" if parts else ""
+    return (
+        f"CPU scale: the `-t` model presets (widths x 1/8, depths x 1/2), {where} instead of Oxford / NCLT"
+        f"{trained}, config/simtown.yaml; the teacher uses the patch stem instead of the ConvStem."
+    )

@@ -337,23 +337,27 @@ def window_noise(
 
 @torch.no_grad()
 def refresh_feature_standardisation(
-    model: Localizer, cache: FrameCache, frames: np.ndarray, n_frames: int, batch_size: int, preserve: bool, dd: _Dist
+    model: Localizer,
+    cache: FrameCache,
+    frames: np.ndarray,
+    n_frames: int,
+    batch_size: int,
+    preserve: bool,
+    dd: _Dist,
+    features: torch.Tensor | None = None,
 ) -> float:
     """Set the decoder's feature standardisation from the eval-mode features of up to ``n_frames`` evenly spaced
     ``frames`` (global indices); returns the mean over channels of the raw per-channel std (logged: a falling value
-    shows the encoder's tokens collapsing). Rank 0 computes, the others receive (ranks keep equal weights)."""
-    from biloc_core.evaluate import encode_frames
+    shows the encoder's tokens collapsing). Rank 0 computes, the others receive (ranks keep equal weights).
 
+    ``features``: (n, D) those frames' eval-mode features already computed with the current weights (the previous
+    epoch's validation encodes the same frames as its retrieval reference), used instead of encoding them again.
+    """
     device = next(model.parameters()).device
     stats = torch.zeros(2, model.feature_dim, device=device)
     if dd.main:
         sel = _evenly_spaced(frames, n_frames)
-        was_training = model.training
-        model.eval()
-        f = encode_frames(
-            lambda x: model.encode(x.to(device)), lambda idx: cache.images(sel[idx]), sel.size, batch_size
-        )
-        model.train(was_training)
+        f = features if features is not None else encode_eval(model, cache, sel, batch_size)
         stats[0] = f.mean(dim=0)
         stats[1] = f.std(dim=0)
     if dd.world > 1:
@@ -361,6 +365,22 @@ def refresh_feature_standardisation(
     std = stats[1].clamp_min(max(float(stats[1].mean()) * 1e-3, 1e-8))  # a dead channel stays finite
     model.denoiser.set_feature_standardisation(stats[0], std, preserve=preserve)
     return float(stats[1].mean())
+
+
+@torch.no_grad()
+def encode_eval(model: Localizer, cache: FrameCache, frames: np.ndarray, batch_size: int) -> torch.Tensor:
+    """(n, D) eval-mode frame features of ``frames`` (global cache indices), in batches of ``batch_size``; the
+    model's train / eval mode is restored."""
+    from biloc_core.evaluate import encode_frames
+
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    f = encode_frames(
+        lambda x: model.encode(x.to(device)), lambda idx: cache.images(frames[idx]), frames.size, batch_size
+    )
+    model.train(was_training)
+    return f
 
 
 def _evenly_spaced(frames: np.ndarray, n: int) -> np.ndarray:
@@ -753,14 +773,23 @@ def train(
     per_rank = tc.batch_size // dd.world
     last: dict[str, Any] = {}
     epochs_this_call = 0
+    carried: list[torch.Tensor] = []
     for epoch in range(start_epoch, tc.epochs):
         if stop_after_epochs is not None and epochs_this_call >= stop_after_epochs:
             break
         feature_std = None
         if tc.feature_standardisation:
             feature_std = refresh_feature_standardisation(
-                model, plain, stat_frames, tc.feature_stat_frames, cfg.eval.batch_size, epoch > 0, dd
+                model,
+                plain,
+                stat_frames,
+                tc.feature_stat_frames,
+                cfg.eval.batch_size,
+                epoch > 0,
+                dd,
+                features=carried[0] if carried else None,
             )
+        carried = []  # the stat frames' features of this epoch's validation, valid until the next optimizer step
         module.train()
         sampler.set_epoch(epoch)
         order = np.fromiter(iter(sampler), dtype=np.int64)
@@ -831,7 +860,7 @@ def train(
         if feature_std is not None:
             ep["feature_std"] = feature_std
         if val_cache is not None and tc.val_every and ((epoch + 1) % tc.val_every == 0 or epoch + 1 == tc.epochs):
-            ep.update(validate(module.model, val_cache, cfg, tc.seed, (plain, stat_frames)))
+            ep.update(validate(module.model, val_cache, cfg, tc.seed, (plain, stat_frames), carried))
         improved = "val_mean_t_m" in ep and ep["val_mean_t_m"] < best
         if improved:
             best = ep["val_mean_t_m"]
@@ -907,6 +936,7 @@ def validate(
     cfg: RunConfig,
     seed: int,
     reference: tuple[FrameCache, np.ndarray] | None = None,
+    reference_features: list[torch.Tensor] | None = None,
 ) -> dict[str, float]:
     """Validation loss (fixed per-window noise) and K=1 errors of the newest frames of up to
     ``eval.batch_size * 8`` evenly spaced windows (each frame encoded once).
@@ -915,6 +945,8 @@ def validate(
     as the position error (m) of nearest-neighbour retrieval of each newest frame among the reference frames
     (:func:`biloc_core.retrieval.nearest_by_feature`): ``val_feature_knn_mean_t_m`` / ``_median_t_m``. A fresh or
     collapsed encoder retrieves no better than chance; the decoder cannot localise better than its features allow.
+    The reference frames' (n, D) features are appended to ``reference_features`` when it is given (the training
+    loop hands them to the next epoch's feature standardisation, which would encode the same frames again).
     """
     from biloc_core.evaluate import decode_windows, encode_frames, errors
     from biloc_core.retrieval import nearest_by_feature
@@ -951,12 +983,9 @@ def validate(
     }
     if reference is not None:
         ref_cache, ref_frames = reference
-        ref_feats = encode_frames(
-            lambda x: model.encode(x.to(device)),
-            lambda idx: ref_cache.images(ref_frames[idx]),
-            ref_frames.size,
-            cfg.eval.batch_size,
-        )
+        ref_feats = encode_eval(model, ref_cache, ref_frames, cfg.eval.batch_size)
+        if reference_features is not None:
+            reference_features.append(ref_feats)
         nn_idx = nearest_by_feature(
             feats[torch.from_numpy(local[:, -1])].float().cpu().numpy(), ref_feats.float().cpu().numpy()
         )

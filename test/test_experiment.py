@@ -336,6 +336,7 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
         "\n".join(json.dumps({"kind": "epoch", "epoch": e, "val_mean_t_m": v}) for e, v in curve)
         + '\n{"kind": "step", "step": 3, "loss": 0.5}\n'
     )
+    (exp / "runs" / "bhvit_s0" / "config.yaml").write_text(yaml.safe_dump({"train": {"batch_size": 8, "epochs": 30}}))
     md = tmp_path / "docs" / "RESULTS.md"
     costs = {"bhvit-t": {"params_m": 0.05, "ops_g": 0.002, "memory_mb": 0.2, "scan_ops_g": 0.001}}
     res = build_results(exp, md, "abc123", costs)
@@ -366,6 +367,8 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     text = md.read_text()
     assert "`abc123`" in text and "## Deviations from the paper" in text
     assert all(d in text for d in DEVIATIONS)
+    # the scale as trained: bhvit_s0's stored config, the other runs' plan overrides (tiny: epochs 2, no batch -> out)
+    assert "sim-town `tiny` instead of Oxford / NCLT (students: batch 8, 30 epochs; the paper: batch 50" in text
     m, s = np.mean(seq_t), np.std(seq_t, ddof=1)
     assert f"{m:.2f} ± {s:.2f} m" in text
     assert "| bhvit-t | 0.050 | 0.0020 | 0.200 | 0.0010 | 3.01 / 0.17 |" in text

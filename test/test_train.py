@@ -209,6 +209,18 @@ def test_kill_and_resume_reproduces_the_uninterrupted_losses(drives, tmp_path, p
     assert resumed.epochs_done == 3
     assert len(got) == len(ref)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-6)
+    # epoch 1's feature standardisation: the full run reuses epoch 0's validation features of the stat frames, the
+    # resumed run encodes them afresh; both must be the same statistics
+    stds = [
+        [
+            e["feature_std"]
+            for e in map(json.loads, (tmp_path / d / "metrics.jsonl").read_text().splitlines())
+            if e["kind"] == "epoch"
+        ]
+        for d in ("full", "killed")
+    ]
+    assert len(stds[0]) == 3 and stds[0][0] > 0
+    np.testing.assert_allclose(stds[1][-3:], stds[0], rtol=1e-6)
     # the validation drive is a training drive: every frame's features retrieve that frame itself (0 m)
     epochs = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines() if '"epoch"' in x]
     val = [e for e in epochs if e["kind"] == "epoch"]
