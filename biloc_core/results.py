@@ -298,6 +298,10 @@ def build_results(
         markdown_costs(costs) if costs else "Not measured (`biloc experiment results --no-costs`).\n",
     ]
     if abl_rows:
+        base_t = acc.get(METHOD_LABELS["bhvit"], {}).get("average", {}).get("t_m")
+        png = md.parent / f"{md.stem}_ablation.png"
+        md.parent.mkdir(parents=True, exist_ok=True)
+        plot_ablation(abl_rows, png, base_t)
         text += [
             "## Ablation: lambda1 / lambda2 (seed 0, average over the test drives)",
             "",
@@ -308,6 +312,8 @@ def build_results(
                 f"| {a['r_deg']:.{digits}f} |"
                 for a in abl_rows
             ],
+            "",
+            f"![ablation]({png.name})",
             "",
         ]
     curves = validation_curves(exp, [r["run"] for r in runs])
@@ -389,6 +395,34 @@ def plot_curves(curves: dict[str, list[tuple[int, float]]], png: str | os.PathLi
     ax.set_ylabel("validation mean position error (m)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def plot_ablation(rows: Sequence[dict], png: str | os.PathLike, baseline_t_m: float | None = None) -> None:
+    """Fig. 6 of the paper: mean position error (m) against lambda1 (runs at the recipe's lambda2) and against
+    lambda2 (runs at the recipe's lambda1), one panel each; ``baseline_t_m`` (plain BHViT, lambda1 = lambda2 = 0,
+    over its seeds) as a dashed line. ``rows``: the ablation rows of :func:`build_results`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from biloc_core.config import AuxSection
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.5), sharey=True)
+    for ax, (swept, fixed, fixed_value) in zip(
+        axes, (("lambda1", "lambda2", AuxSection.lambda2), ("lambda2", "lambda1", AuxSection.lambda1)), strict=True
+    ):
+        pts = sorted((r[swept], r["t_m"]) for r in rows if math.isclose(r[fixed], fixed_value))
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", color="tab:red", label="BiLoc, seed 0")
+        if baseline_t_m is not None:
+            ax.axhline(baseline_t_m, color="k", ls="--", lw=1, label="BHViT (lambda1 = lambda2 = 0), mean over seeds")
+        ax.set_xlabel(f"{swept} ({fixed} = {fixed_value:g})")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean position error (m), test average")
+    axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(png, dpi=100)
     plt.close(fig)

@@ -376,6 +376,8 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     assert "## Feature-use control" in text and "25.00" in text
     assert "](../exp/eval/test/teacher/plots/trajectory_test_00.png)" in text
     assert "| biloc_l1_0.4_l2_0.05 | 0.4 | 0.05 |" in text
+    assert "![ablation](RESULTS_ablation.png)" in text
+    assert (tmp_path / "docs" / "RESULTS_ablation.png").read_bytes()[:4] == b"\x89PNG"
     assert "| bhvit_s0 | 3 | 6.00 (1) | 6.50 |" in text and "(RESULTS_validation_curves.png)" in text
 
 
