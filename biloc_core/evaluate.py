@@ -363,6 +363,8 @@ def report(preds: Sequence[Predictions]) -> dict[str, dict]:
         "Scan Context retrieval": {},
         "model (K=1), seen": {},
         "model (K=1), novel": {},
+        "Scan Context retrieval, seen": {},
+        "Scan Context retrieval, novel": {},
         SHUFFLED_ROW: {},
     }
     for p in preds:
@@ -376,9 +378,11 @@ def report(preds: Sequence[Predictions]) -> dict[str, dict]:
                 *errors(p.extra["t_meanpose"], p.extra["q_meanpose"], p.t_gt, p.q_gt)
             )
         if "t_retrieval" in p.extra:
-            rows["Scan Context retrieval"][p.name] = summarize(
-                *errors(p.extra["t_retrieval"], p.extra["q_retrieval"], p.t_gt, p.q_gt)
-            )
+            rte, rre = errors(p.extra["t_retrieval"], p.extra["q_retrieval"], p.t_gt, p.q_gt)
+            rows["Scan Context retrieval"][p.name] = summarize(rte, rre)
+            if p.seen is not None:
+                rows["Scan Context retrieval, seen"][p.name] = summarize(rte[p.seen], rre[p.seen])
+                rows["Scan Context retrieval, novel"][p.name] = summarize(rte[~p.seen], rre[~p.seen])
         if "t_shuffled" in p.extra:
             rows[SHUFFLED_ROW][p.name] = summarize(
                 *errors(p.extra["t_shuffled"], p.extra["q_shuffled"], p.t_gt, p.q_gt)

@@ -350,11 +350,26 @@ def pilot_checks(teacher_rows: dict[str, dict], bhvit_rows: dict[str, dict], rat
         {"name": n, "passed": bool(p and not (math.isnan(a) or math.isnan(b))), "lhs_m": a, "rhs_m": b, "rule": r}
         for n, p, a, b, r in checks
     ]
-    return {
+    result = {
         "passed": all(c["passed"] for c in out),
         "checks": out,
         "errors_m": {"teacher": teacher, "scan_context": retrieval, "mean_pose": meanpose, "bhvit": bhvit},
     }
+    # information only (the checks above decide): the same errors on the seen and on the novel validation frames,
+    # where the evaluations have those rows; retrieval's errors are bimodal, so the two regimes can disagree
+    split = {}
+    for part in ("seen", "novel"):
+        got = {
+            "teacher": teacher_rows.get(f"model (K=1), {part}"),
+            "scan_context": teacher_rows.get(f"Scan Context retrieval, {part}"),
+            "bhvit": bhvit_rows.get(f"model (K=1), {part}"),
+        }
+        if all(v is not None for v in got.values()):
+            split[part] = {k: float(v["average"]["mean_t_m"]) for k, v in got.items()}
+            split[part]["n"] = int(got["teacher"]["average"]["n"])
+    if split:
+        result["split_m"] = split
+    return result
 
 
 def pilot_failure_message(result: dict) -> str:

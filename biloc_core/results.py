@@ -177,6 +177,18 @@ def markdown_pilot(pilot: dict) -> str:
     for c in pilot["checks"]:
         verdict = "pass" if c["passed"] else "FAIL"
         lines.append(f"- {c['name']} ({c['rule']}): {c['lhs_m']:.2f} m vs {c['rhs_m']:.2f} m: {verdict}")
+    split = pilot.get("split_m") or {}
+    if split:
+        lines += [
+            "",
+            "The same mean position errors on the seen and the novel validation frames (information only):",
+            "",
+        ]
+        lines += ["| frames | n | teacher | Scan Context | BHViT |", "|---|---|---|---|---|"]
+        for part, v in split.items():
+            lines.append(
+                f"| {part} | {v['n']} | {v['teacher']:.2f} m | {v['scan_context']:.2f} m | {v['bhvit']:.2f} m |"
+            )
     return "\n".join(lines) + "\n"
 
 

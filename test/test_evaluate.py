@@ -129,6 +129,16 @@ def test_predictions_round_trip_and_report(tmp_path) -> None:
     assert SHUFFLED_ROW not in rows
     p.extra["t_shuffled"], p.extra["q_shuffled"] = p.t_gt + 7.0, p.q_gt
     assert report([p])[SHUFFLED_ROW]["average"]["mean_t_m"] == pytest.approx(7.0 * math.sqrt(3))
+    # retrieval split like the model: 0.5 m off on the seen frames, 40 m on the novel ones
+    off = np.where(p.seen, 0.5, 40.0)
+    p.extra["t_retrieval"] = p.t_gt + np.column_stack([off, np.zeros((5, 2))])
+    p.extra["q_retrieval"] = p.q_gt
+    got = report([p])
+    assert got["Scan Context retrieval"]["average"]["mean_t_m"] == pytest.approx(off.mean())
+    assert got["Scan Context retrieval, seen"]["sequences"]["drive_a"] == pytest.approx(
+        {"mean_t_m": 0.5, "mean_r_deg": 0.0, "median_t_m": 0.5, "median_r_deg": 0.0, "n": 3}, abs=1e-4
+    )
+    assert got["Scan Context retrieval, novel"]["average"]["mean_t_m"] == pytest.approx(40.0)
 
 
 @pytest.mark.parametrize("n", [2, 3, 10, 101])

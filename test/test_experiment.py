@@ -27,7 +27,7 @@ from biloc_core.experiment import (
     train_frames,
 )
 from biloc_core.geometry import quat_from_euler
-from biloc_core.results import DEVIATIONS, build_results
+from biloc_core.results import DEVIATIONS, build_results, markdown_pilot
 
 from synthetic_drives import tiny_recipe, write_drive
 
@@ -138,6 +138,35 @@ def test_pilot_checks_pass_and_fail() -> None:
     assert not nan["checks"][0]["passed"]
     with pytest.raises(ExperimentError, match="no row 'Scan Context retrieval'"):
         pilot_checks(rows(2.0), rows(3.0))
+    assert "split_m" not in ok  # no seen / novel rows in the evaluations: no split
+
+
+def test_pilot_records_the_seen_and_novel_errors_beside_its_checks() -> None:
+    def split(rows_: dict, prefix: str, seen: float, novel: float) -> dict:
+        for part, v in (("seen", seen), ("novel", novel)):
+            rows_[f"{prefix}, {part}"] = {
+                "sequences": {},
+                "average": {"mean_t_m": v, "n": 92 if part == "seen" else 88},
+            }
+        return rows_
+
+    teacher = split(
+        split(rows(65.0, retrieval=54.0, meanpose=100.0), "model (K=1)", 50.0, 81.0),
+        "Scan Context retrieval",
+        2.4,
+        108.0,
+    )
+    bhvit = split(rows(67.0), "model (K=1)", 55.0, 80.0)
+    res = pilot_checks(teacher, bhvit)
+    assert [c["passed"] for c in res["checks"]] == [False, True, False]  # the checks are unchanged
+    assert res["split_m"] == {
+        "seen": {"teacher": 50.0, "scan_context": 2.4, "bhvit": 55.0, "n": 92},
+        "novel": {"teacher": 81.0, "scan_context": 108.0, "bhvit": 80.0, "n": 88},
+    }
+    text = markdown_pilot(res)
+    assert (
+        "| seen | 92 | 50.00 m | 2.40 m | 55.00 m |" in text and "| novel | 88 | 81.00 m | 108.00 m | 80.00 m |" in text
+    )
 
 
 # --- execution with a recording backend -----------------------------------------------------------------------------
