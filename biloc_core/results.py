@@ -227,6 +227,7 @@ def build_results(
     md = Path(md_path)
     plan = _load_plan(exp)
     runs = _plan_runs(plan)
+    md.parent.mkdir(parents=True, exist_ok=True)  # the markdown and its plots
     by_method: dict[str, list[dict[str, SeqStats]]] = {}
     ablation: list[tuple[str, float, float, dict[str, SeqStats]]] = []
     baselines: dict[str, list[dict[str, SeqStats]]] = {}
@@ -312,7 +313,6 @@ def build_results(
     if abl_rows:
         base_t = acc.get(METHOD_LABELS["bhvit"], {}).get("average", {}).get("t_m")
         png = md.parent / f"{md.stem}_ablation.png"
-        md.parent.mkdir(parents=True, exist_ok=True)
         plot_ablation(abl_rows, png, base_t)
         text += [
             "## Ablation: lambda1 / lambda2 (seed 0, average over the test drives)",
@@ -331,7 +331,6 @@ def build_results(
     curves = validation_curves(exp, [r["run"] for r in runs])
     if curves:
         png = md.parent / f"{md.stem}_validation_curves.png"
-        md.parent.mkdir(parents=True, exist_ok=True)
         plot_curves(curves, png)
         text += ["## Validation curves", "", markdown_curves(curves, png.name, digits)]
     if plots:
@@ -342,7 +341,6 @@ def build_results(
         text += ["## Missing", "", "Runs without test predictions yet: " + ", ".join(missing) + ".", ""]
     deviations = [scale_deviation(exp, plan.get("preset"), runs), *DEVIATIONS]
     text += ["## Deviations from the paper", "", *[f"- {d}" for d in deviations], ""]
-    md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text("\n".join(text))
     return {
         "accuracy": acc,

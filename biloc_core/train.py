@@ -948,7 +948,7 @@ def validate(
     The reference frames' (n, D) features are appended to ``reference_features`` when it is given (the training
     loop hands them to the next epoch's feature standardisation, which would encode the same frames again).
     """
-    from biloc_core.evaluate import decode_windows, encode_frames, errors
+    from biloc_core.evaluate import decode_windows, errors
     from biloc_core.retrieval import nearest_by_feature
 
     was_training = model.training
@@ -961,9 +961,7 @@ def validate(
     win = windows[sel]
     uniq, inverse = np.unique(win, return_inverse=True)
     device = next(model.parameters()).device
-    feats = encode_frames(
-        lambda x: model.encode(x.to(device)), lambda idx: cache.images(uniq[idx]), uniq.size, cfg.eval.batch_size
-    )
+    feats = encode_eval(model, cache, uniq, cfg.eval.batch_size)
     local = inverse.reshape(win.shape)
     t_all, q_all = frame_poses(cache, cfg.data.pose_frame)
     stats = model.pose_stats
