@@ -70,7 +70,7 @@ TEACHER_OVERRIDES: tuple[str, ...] = ("train.pose_head_weight=1.0",)
 PROFILES: dict[str, Profile] = {
     "tiny": Profile("tiny", student_epochs=2, teacher_epochs=2, max_steps_per_epoch=4),
     "small": Profile("small", student_epochs=30, teacher_epochs=30, overrides=("train.batch_size=8",)),
-    "standard": Profile("standard", student_epochs=20, teacher_epochs=8),
+    "standard": Profile("standard", student_epochs=16, teacher_epochs=16, overrides=("train.batch_size=8",)),
 }
 
 #: Student method -> CPU model preset.
@@ -97,7 +97,7 @@ WINDOWS_PER_S: dict[str, float] = {
 }
 
 #: Nominal training frames (= windows per epoch) per sim-town preset when no data is there yet to count.
-NOMINAL_TRAIN_FRAMES: dict[str, int] = {"tiny": 34, "small": 500, "standard": 2400}
+NOMINAL_TRAIN_FRAMES: dict[str, int] = {"tiny": 34, "small": 500, "standard": 850}
 
 
 @dataclass(frozen=True)
@@ -369,7 +369,39 @@ def pilot_checks(teacher_rows: dict[str, dict], bhvit_rows: dict[str, dict], rat
             split[part]["n"] = int(got["teacher"]["average"]["n"])
     if split:
         result["split_m"] = split
+        if "seen" in split and "novel" in split:
+            result["novel_share_window"] = novel_share_window(split["seen"], split["novel"], ratio)
     return result
+
+
+def _share_interval(seen_margin: float, novel_margin: float) -> tuple[float, float] | None:
+    """Novel shares f in [0, 1] where (1 - f) * seen_margin + f * novel_margin > 0 (None: no f), as (lo, hi)."""
+    if seen_margin > 0 and novel_margin > 0:
+        return (0.0, 1.0)
+    if seen_margin <= 0 and novel_margin <= 0:
+        return None
+    root = seen_margin / (seen_margin - novel_margin)  # where the line crosses 0, inside (0, 1)
+    return (root, 1.0) if novel_margin > 0 else (0.0, root)
+
+
+def novel_share_window(seen: dict, novel: dict, ratio: float = PILOT_RATIO) -> dict:
+    """For which share of novel frames the two checks that set the teacher against retrieval and BHViT would pass.
+
+    A drive's mean error is (1 - f) * seen + f * novel for its novel share f, so each check is linear in f. With the
+    seen / novel mean errors (m) of ``split_m`` (teacher, scan_context, bhvit), this returns the intervals of f for
+    "teacher beats retrieval", for "binarization costs" and for both; ``null`` where no f in [0, 1] passes. It
+    reads how far the benchmark's seen / novel mix decides the pilot (docs/training.md): information only.
+    Returns ``{teacher_beats_retrieval, binarization_costs, both}``, each ``[lo, hi]`` or None.
+    """
+    first = _share_interval(seen["scan_context"] - seen["teacher"], novel["scan_context"] - novel["teacher"])
+    third = _share_interval(seen["bhvit"] - ratio * seen["teacher"], novel["bhvit"] - ratio * novel["teacher"])
+    both = None
+    if first is not None and third is not None and max(first[0], third[0]) < min(first[1], third[1]):
+        both = (max(first[0], third[0]), min(first[1], third[1]))
+    return {
+        k: (None if v is None else [float(v[0]), float(v[1])])
+        for k, v in (("teacher_beats_retrieval", first), ("binarization_costs", third), ("both", both))
+    }
 
 
 def pilot_failure_message(result: dict) -> str:

@@ -189,6 +189,18 @@ def markdown_pilot(pilot: dict) -> str:
             lines.append(
                 f"| {part} | {v['n']} | {v['teacher']:.2f} m | {v['scan_context']:.2f} m | {v['bhvit']:.2f} m |"
             )
+    window = pilot.get("novel_share_window")
+    if window:
+
+        def span(v: list[float] | None) -> str:
+            return "no share" if v is None else f"{v[0]:.2f}-{v[1]:.2f}"
+
+        lines += [
+            "",
+            "Shares of novel frames for which a drive with these seen / novel errors would pass (information only): "
+            f"teacher beats retrieval {span(window['teacher_beats_retrieval'])}, binarization costs "
+            f"{span(window['binarization_costs'])}, both {span(window['both'])}.",
+        ]
     return "\n".join(lines) + "\n"
 
 

@@ -163,10 +163,24 @@ def test_pilot_records_the_seen_and_novel_errors_beside_its_checks() -> None:
         "seen": {"teacher": 50.0, "scan_context": 2.4, "bhvit": 55.0, "n": 92},
         "novel": {"teacher": 81.0, "scan_context": 108.0, "bhvit": 80.0, "n": 88},
     }
+    # teacher < retrieval where (1 - f)(2.4 - 50) + f(108 - 81) > 0: f > 47.6 / 74.6; BHViT >= 1.3 x teacher for no f
+    window = res["novel_share_window"]
+    assert window["teacher_beats_retrieval"] == pytest.approx([47.6 / 74.6, 1.0])
+    assert window["binarization_costs"] is None and window["both"] is None
     text = markdown_pilot(res)
     assert (
         "| seen | 92 | 50.00 m | 2.40 m | 55.00 m |" in text and "| novel | 88 | 81.00 m | 108.00 m | 80.00 m |" in text
     )
+    assert "teacher beats retrieval 0.64-1.00, binarization costs no share, both no share" in text
+    # a student 2 x the teacher on seen frames: the two checks pass together for novel shares in a narrow band
+    bhvit2 = split(rows(60.0), "model (K=1)", 16.0, 80.0)
+    teacher2 = split(
+        split(rows(40.0, retrieval=54.0, meanpose=100.0), "model (K=1)", 8.0, 81.0), "Scan Context retrieval", 2.4, 108
+    )
+    w2 = pilot_checks(teacher2, bhvit2)["novel_share_window"]
+    lo, hi = 5.6 / (5.6 + 27.0), 5.6 / (5.6 + 25.3)  # 0.172-0.181
+    assert w2["teacher_beats_retrieval"] == pytest.approx([lo, 1.0])
+    assert w2["binarization_costs"] == pytest.approx([0.0, hi]) and w2["both"] == pytest.approx([lo, hi])
 
 
 # --- execution with a recording backend -----------------------------------------------------------------------------
@@ -279,10 +293,10 @@ def test_dry_run_prints_the_plan_and_status(tmp_path, capsys) -> None:
 def test_estimates_follow_epochs_frames_and_throughput(tmp_path) -> None:
     plan = build_plan(tmp_path, "standard", seeds=1)
     frames, counted = train_frames(plan)
-    assert (frames, counted) == (2400, False)
-    # 20 epochs x 2,400 windows at 14.8 windows/s; the teacher 8 epochs at 3.37 windows/s
-    assert estimate_minutes(plan, plan.step("train/bhvit_s0"), frames) == pytest.approx(20 * 2400 / 14.8 / 60)
-    assert estimate_minutes(plan, plan.step("train/teacher"), frames) == pytest.approx(8 * 2400 / 3.37 / 60)
+    assert (frames, counted) == (850, False)
+    # 16 epochs x 850 windows at 14.8 windows/s; the teacher the same epochs at 3.37 windows/s
+    assert estimate_minutes(plan, plan.step("train/bhvit_s0"), frames) == pytest.approx(16 * 850 / 14.8 / 60)
+    assert estimate_minutes(plan, plan.step("train/teacher"), frames) == pytest.approx(16 * 850 / 3.37 / 60)
     assert estimate_minutes(plan, plan.step("pilot"), frames) is None
     tiny = build_plan(tmp_path / "t", "tiny", seeds=1)  # the step cap (4 x batch 16) bounds the windows per epoch
     assert estimate_minutes(tiny, tiny.step("train/bhvit_s0"), 1000) == pytest.approx(2 * 64 / 14.8 / 60)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from pathlib import Path
 
@@ -343,9 +344,24 @@ def test_training_drives_repeat_their_places_and_test_drives_add_novel_ones(worl
     plans = {p.name: p for p in plan_drives(world, get_sim_preset("standard"), 0)}
     train = [plans[f"train_{i:02d}"] for i in range(4)]
     repeat = [_share_seen(p, train[:i]) for i, p in enumerate(train) if i]
-    assert np.mean(repeat) > 0.6 and max(repeat) > 0.8  # measured 0.84, 1.0, 0.19 (a drive may explore)
-    seen = [_share_seen(plans[f"test_{i:02d}"], train) for i in range(4)]
-    assert min(seen) > 0.5 and min(seen) < 0.95  # mostly seen places, with novel stretches (0.63-0.89)
+    assert min(repeat) > 0.5 and max(repeat) > 0.9  # later training drives repeat the earlier ones' places
+    seen = [_share_seen(plans[f"test_{i:02d}"], train) for i in range(2)]
+    assert max(seen) > 0.95 and min(seen) < 0.8  # one test drive all seen, one with a novel stretch
+
+
+def test_validation_drive_leaves_the_training_streets_for_its_novel_share(world):
+    """``validation_novel_fraction``: the route first keeps to training streets, then prefers others."""
+    std = get_sim_preset("standard")
+    plans = {p.name: p for p in plan_drives(world, std, 0)}
+    train = [plans[f"train_{i:02d}"] for i in range(std.n_train)]
+    val = plans["val_00"]
+    assert 0.3 < _share_seen(val, train) < 0.7
+    # without the novel share the same validation seed keeps to the training streets all the way
+    repeat = {p.name: p for p in plan_drives(world, dataclasses.replace(std, validation_novel_fraction=0.0), 0)}
+    assert _share_seen(repeat["val_00"], train) > 0.95
+    # the novel share is a tail: the walk's first streets are those of the plain validation route
+    assert val.route.edges[:3] == repeat["val_00"].route.edges[:3]
+    assert plans["train_03"].route.edges == repeat["train_03"].route.edges  # training drives are unchanged
 
 
 def test_world_has_the_district_features(world):
@@ -370,7 +386,8 @@ def test_world_has_the_district_features(world):
 def test_presets_registry():
     assert set(SIM_PRESETS) == {"tiny", "small", "standard"}
     std = get_sim_preset("standard")
-    assert (std.n_train, std.n_test) == (4, 4) and std.n_validation >= 1 and std.firings_per_sweep == 2170
+    assert (std.n_train, std.n_test) == (4, 2) and std.n_validation >= 1 and std.firings_per_sweep == 2170
+    assert std.validation_novel_fraction == 0.5 and get_sim_preset("small").validation_novel_fraction == 0.0
     with pytest.raises(Exception, match="known"):
         get_sim_preset("huge")
 

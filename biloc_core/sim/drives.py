@@ -48,6 +48,7 @@ def plan_route(
     length_m: float,
     seen: set[tuple[int, bool]] | None,
     prefer_seen: bool,
+    after: Route | None = None,
 ) -> Route:
     """Random walk of at least ``length_m`` metres.
 
@@ -56,18 +57,22 @@ def plan_route(
         prefer_seen: True: start on, and mostly keep to, streets driven in the same direction in ``seen`` ("seen"
             places, as evaluation labels them by position and heading; what every drive after the first does);
             False: prefer streets and directions not in ``seen`` (exploration).
+        after: continue this walk (from its last node, no U-turn onto its last street) instead of starting anew;
+            the result holds both, and ``length_m`` counts the new streets only.
     """
-    if seen and prefer_seen:
+    if after is not None:
+        node = after.nodes[-1]
+    elif seen and prefer_seen:
         e0, fwd0 = sorted(seen)[int(rng.integers(len(seen)))]
         node = int(net.edges[e0, 0] if fwd0 else net.edges[e0, 1])
     else:
         node = int(rng.integers(len(net.nodes)))
-    prev_edge = -1
-    edges: list[int] = []
-    forward: list[bool] = []
-    nodes = [node]
+    prev_edge = after.edges[-1] if after is not None and after.edges else -1
+    edges: list[int] = list(after.edges) if after is not None else []
+    forward: list[bool] = list(after.forward) if after is not None else []
+    nodes = list(after.nodes) if after is not None else [node]
     total = 0.0
-    used: set[int] = set()
+    used: set[int] = set(edges)
     while total < length_m:
         options = [(e, o) for e, o in net.neighbours(node) if e != prev_edge] or net.neighbours(node)
         w = np.ones(len(options))

@@ -80,7 +80,10 @@ def plan_drives(
     for chrono, (split, i, seed) in enumerate(roles):
         rng = np.random.default_rng([seed, _ROLE_TAG[split], i])
         length = preset.validation_route_length_m if split == "validation" else preset.route_length_m
-        route = plan_route(world.roads, rng, length, seen or None, True)  # drives after the first repeat places
+        novel = preset.validation_novel_fraction if split == "validation" else 0.0
+        route = plan_route(world.roads, rng, (1.0 - novel) * length, seen or None, True)  # later drives repeat places
+        if novel > 0.0:  # then leave the training streets for the rest of the route
+            route = plan_route(world.roads, rng, novel * length, seen or None, False, after=route)
         if split == "train":
             seen |= route.directed()
         traj = drive_trajectory(world.roads, route, rng)

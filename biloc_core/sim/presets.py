@@ -1,9 +1,11 @@
 """The sim-town presets: ``tiny`` (tests), ``small`` (demo), ``standard`` (the benchmark).
 
-Sizing of ``standard`` (docs/simulation.md): the training issue has ~10 runs of <= 90 min on 2 CPU cores, so the
-benchmark holds ~2,500 training frames (4 drives of ~1.2 km) recorded every 4th sweep of the 10 Hz sensor (0.4 s
-apart: NCLT's frame spacing after its ~5 Hz sync and stride 2), full HDL-32E resolution, 4 test drives, and 2
-validation drives from another drive seed for model selection: 5,338 scans with world and drive seed 0.
+Sizing of ``standard`` (docs/simulation.md): the training issue has ~10 runs of <= 90 min on 2 CPU cores, and a
+teacher trained from scratch localises only where its training drives passed several times (docs/training.md), so the
+benchmark is ``small``'s district walked by 4 training drives of ~500 m (846 frames, most places 2-4 passes),
+recorded every 4th sweep of the 10 Hz sensor (0.4 s apart: NCLT's frame spacing after its ~5 Hz sync and stride 2),
+full HDL-32E resolution, 2 test drives (one all seen, one half) and 1 validation drive from another drive seed whose
+second half leaves the training streets, so the pilot sees both regimes: 1,515 scans with world and drive seed 0.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ class SimPreset:
         firings_per_sweep: azimuth samples per turn (2170 = full HDL-32E; fewer = decimated).
         gt_rate_hz: ground-truth rate. moving_vehicles: other cars driving during each drive.
         description: one line for the help text.
+        validation_novel_fraction: share of each validation route, at its end, that prefers streets no training
+            drive took (0: the validation drives repeat places like the test drives).
     """
 
     name: str
@@ -38,6 +42,7 @@ class SimPreset:
     gt_rate_hz: float
     moving_vehicles: int
     description: str
+    validation_novel_fraction: float = 0.0
 
     @property
     def scan_period_s(self) -> float:
@@ -76,15 +81,16 @@ SIM_PRESETS: dict[str, SimPreset] = {
         SimPreset(
             name="standard",
             n_train=4,
-            n_test=4,
-            n_validation=2,
-            route_length_m=1200.0,
-            validation_route_length_m=800.0,
+            n_test=2,
+            n_validation=1,
+            route_length_m=500.0,
+            validation_route_length_m=400.0,
             sweep_stride=4,
             firings_per_sweep=2170,
             gt_rate_hz=50.0,
-            moving_vehicles=20,
-            description="benchmark: 4 train, 4 test, 2 validation drives of ~0.8-1.2 km, full HDL-32E, every 4th sweep",
+            moving_vehicles=16,
+            description="benchmark: 4 train drives of ~500 m over shared streets, 2 test, 1 half-novel validation",
+            validation_novel_fraction=0.5,
         ),
     )
 }
