@@ -65,8 +65,8 @@ class Profile:
 #: std at 0.19 against 0.036). The students keep the paper's losses (pose_head_weight 0, the recipe's default).
 TEACHER_OVERRIDES: tuple[str, ...] = ("train.pose_head_weight=1.0",)
 
-#: Budget per preset (docs/training.md, "Running the comparison"). standard: 20 student epochs of ~125 steps at
-#: ~15 windows/s (bhvit-t, one thread) ~ 45 min + validation; the patch-stem teacher at ~10 min/epoch gets 8 epochs.
+#: Budget per preset (docs/training.md, "Running the comparison"). standard: 16 epochs of ~106 steps of 8 for every
+#: run (~1,700 steps, as small's 30): bhvit-t ~15 min, the patch-stem teacher ~47 min, reactnet-t ~1 h on one thread.
 PROFILES: dict[str, Profile] = {
     "tiny": Profile("tiny", student_epochs=2, teacher_epochs=2, max_steps_per_epoch=4),
     "small": Profile("small", student_epochs=30, teacher_epochs=30, overrides=("train.batch_size=8",)),
