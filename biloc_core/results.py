@@ -37,14 +37,18 @@ METHOD_PRESETS: dict[str, str] = {
     "biloc": "biloc-t",
 }
 
+#: How augmented labels differ from DiffLoc's, where a run augments (``augmentation_deviation``).
+CORRECTED_LABELS = (
+    "Corrected augmentation labels (`augment.label_mode: consistent`: label R_gt R_aug^T with the translation moved) "
+    "instead of DiffLoc's R_aug R_gt with the translation unchanged."
+)
+
 DEVIATIONS = (
     "No DINOv2 weights: the teacher's ViT is trained from scratch, not initialised from DINOv2; as a stand-in "
     "place signal the teacher (only) trains with a pose-regression head (`train.pose_head_weight` 1).",
     "x0 prediction: every run's denoiser outputs the pose and is trained with DiffLoc's two L1 terms in pose space "
     "(`model.prediction: x0`), not DiffLoc's noise L1; DDIM derives the noise from it (docs/training.md).",
     "No static-object mask: sim-town has no semantic labels, so moving objects are not masked out of the range images.",
-    "Corrected augmentation labels (`augment.label_mode: consistent`: label R_gt R_aug^T with the translation moved) "
-    "instead of DiffLoc's R_aug R_gt with the translation unchanged.",
     "Lambda: the paper tuned lambda1 / lambda2 on a test sequence (Fig. 6); here they are fixed by the recipe "
     "(0.8 / 0.05) and the ablation is reported on the test drives only as an ablation, not used for selection.",
     "The pilot (validation drives) reuses the main teacher and the seed-0 BHViT run.",
@@ -351,7 +355,7 @@ def build_results(
         text.append("")
     if missing:
         text += ["## Missing", "", "Runs without test predictions yet: " + ", ".join(missing) + ".", ""]
-    deviations = [scale_deviation(exp, plan.get("preset"), runs), *DEVIATIONS]
+    deviations = [scale_deviation(exp, plan.get("preset"), runs), augmentation_deviation(exp, runs), *DEVIATIONS]
     text += ["## Deviations from the paper", "", *[f"- {d}" for d in deviations], ""]
     md.write_text("\n".join(text))
     return {
@@ -477,6 +481,27 @@ def _lambdas(exp: Path, run: str, overrides: Sequence[str]) -> tuple[float, floa
 
     v = _run_values(exp, run, overrides, {"aux.lambda1": AuxSection.lambda1, "aux.lambda2": AuxSection.lambda2})
     return float(v["aux.lambda1"]), float(v["aux.lambda2"])
+
+
+def augmentation_deviation(exp: Path, runs: Sequence[dict]) -> str:
+    """Whether the runs augmented, from their ``augment.enabled`` (``_run_values``; runs where it is unknown are
+    left out): DiffLoc trains with random rotations and translations, so runs without them deviate."""
+    on, off = [], []
+    for s in runs:
+        v = _run_values(exp, s["run"], s["overrides"], {"augment.enabled": None})["augment.enabled"]
+        if v is not None:
+            (on if v else off).append(s["run"])
+    if off and not on:
+        return (
+            "No augmentation: every run trained with `augment.enabled` false, without DiffLoc's random rotations and "
+            "translations of the cloud (where it is enabled, "
+            + CORRECTED_LABELS[0].lower()
+            + CORRECTED_LABELS[1:-1]
+            + ")."
+        )
+    if on and off:
+        return CORRECTED_LABELS[:-1] + f"; augmented runs: {', '.join(on)}; the others trained without augmentation."
+    return CORRECTED_LABELS
 
 
 def scale_deviation(exp: Path, preset: str | None, runs: Sequence[dict]) -> str:

@@ -27,7 +27,7 @@ from biloc_core.experiment import (
     train_frames,
 )
 from biloc_core.geometry import quat_from_euler
-from biloc_core.results import DEVIATIONS, build_results, markdown_pilot
+from biloc_core.results import CORRECTED_LABELS, DEVIATIONS, augmentation_deviation, build_results, markdown_pilot
 
 from synthetic_drives import tiny_recipe, write_drive
 
@@ -379,7 +379,9 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
         "\n".join(json.dumps({"kind": "epoch", "epoch": e, "val_mean_t_m": v}) for e, v in curve)
         + '\n{"kind": "step", "step": 3, "loss": 0.5}\n'
     )
-    (exp / "runs" / "bhvit_s0" / "config.yaml").write_text(yaml.safe_dump({"train": {"batch_size": 8, "epochs": 30}}))
+    (exp / "runs" / "bhvit_s0" / "config.yaml").write_text(
+        yaml.safe_dump({"train": {"batch_size": 8, "epochs": 30}, "augment": {"enabled": False}})
+    )
     md = tmp_path / "docs" / "RESULTS.md"
     costs = {"bhvit-t": {"params_m": 0.05, "ops_g": 0.002, "memory_mb": 0.2, "scan_ops_g": 0.001}}
     res = build_results(exp, md, "abc123", costs)
@@ -412,6 +414,13 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     assert all(d in text for d in DEVIATIONS)
     # the scale as trained: bhvit_s0's stored config, the other runs' plan overrides (tiny: epochs 2, no batch -> out)
     assert "sim-town `tiny` instead of Oxford / NCLT (students: batch 8, 30 epochs; the paper: batch 50" in text
+    # augmentation as trained: only bhvit_s0's config says (off); the others are unknown and left out
+    assert (
+        "No augmentation: every run trained with `augment.enabled` false" in text and "corrected augmentation" in text
+    )
+    runs = [{"run": "a", "overrides": ["augment.enabled=true"]}, {"run": "b", "overrides": ["augment.enabled=false"]}]
+    assert augmentation_deviation(exp, runs).endswith("augmented runs: a; the others trained without augmentation.")
+    assert augmentation_deviation(exp, runs[:1]) == CORRECTED_LABELS
     m, s = np.mean(seq_t), np.std(seq_t, ddof=1)
     assert f"{m:.2f} ± {s:.2f} m" in text
     assert "| bhvit-t | 0.050 | 0.0020 | 0.200 | 0.0010 | 3.01 / 0.17 |" in text
