@@ -51,6 +51,9 @@ class Profile:
         sim_preset: ``biloc simulate`` preset name. student_epochs / teacher_epochs: ``train.epochs``.
         max_steps_per_epoch: ``train.max_steps_per_epoch`` (0 = all windows).
         overrides: further recipe overrides for every run (``NAME=VALUE``).
+        fp_teacher: BiLoc distils from (and the pilot measures against) BHViT's full-precision twin, the run
+            :data:`FP_TEACHER_RUN` (teacher stage with :data:`FP_TEACHER`), instead of the recipe's DiffLoc-t; the
+            DiffLoc-t run ``teacher`` then stays in the comparison as a baseline (same recipe, not distilled from).
     """
 
     sim_preset: str
@@ -58,6 +61,7 @@ class Profile:
     teacher_epochs: int
     max_steps_per_epoch: int = 0
     overrides: tuple[str, ...] = ()
+    fp_teacher: bool = False
 
 
 #: The teacher's additions to the recipe: the pose head stands in for the DINOv2 initialisation this machine cannot
@@ -65,12 +69,30 @@ class Profile:
 #: std at 0.19 against 0.036). The students keep the paper's losses (pose_head_weight 0, the recipe's default).
 TEACHER_OVERRIDES: tuple[str, ...] = ("train.pose_head_weight=1.0",)
 
+#: The full-precision BHViT teacher's recipe additions (docs/training.md, "The teacher"): the BHViT students' own
+#: network with every binary site real, trained with their losses (no pose head: on standard's validation drive the
+#: pose head made the twin worse, 35.9 against 33.3 m). The from-scratch DiffLoc-t teacher localised the places the
+#: training drives passed worse than the binary BHViT student, so it could not show what binarization costs.
+FP_TEACHER: tuple[str, ...] = ("model.preset=bhvit-fp-t", "model.overrides={}")
+
+#: The run that trains the full-precision teacher (profiles with ``fp_teacher``).
+FP_TEACHER_RUN = "bhvit_fp"
+
+#: Method of the plan's fixed-name runs (the others are named after their method).
+RUN_METHODS: dict[str, str] = {"teacher": "teacher", FP_TEACHER_RUN: "bhvit_fp"}
+
 #: Budget per preset (docs/training.md, "Running the comparison"). standard: 16 epochs of ~106 steps of 8 for every
 #: run (~1,700 steps, as small's 30): bhvit-t ~15 min, the patch-stem teacher ~47 min, reactnet-t ~1 h on one thread.
 PROFILES: dict[str, Profile] = {
     "tiny": Profile("tiny", student_epochs=2, teacher_epochs=2, max_steps_per_epoch=4),
     "small": Profile("small", student_epochs=30, teacher_epochs=30, overrides=("train.batch_size=8",)),
-    "standard": Profile("standard", student_epochs=16, teacher_epochs=16, overrides=("train.batch_size=8",)),
+    "standard": Profile(
+        "standard",
+        student_epochs=16,
+        teacher_epochs=16,
+        overrides=("train.batch_size=8",),
+        fp_teacher=True,
+    ),
 }
 
 #: Student method -> CPU model preset.
@@ -90,6 +112,7 @@ ABLATION_GRID: tuple[tuple[float, float], ...] = ((0.4, 0.05), (1.6, 0.05), (0.8
 #: biloc as re-measured after the one-pass attention quantizers (load ~3.5; the others at load 3-7 before).
 WINDOWS_PER_S: dict[str, float] = {
     "teacher": 3.37,
+    "bhvit_fp": 14.8,
     "reactnet": 1.95,
     "binaryvit": 14.7,
     "bhvit": 14.8,
@@ -215,8 +238,10 @@ def build_plan(
         raise ConfigError(f"seeds must be >= 1; found {seeds}")
     prof = PROFILES[preset]
     common = [f"train.max_steps_per_epoch={prof.max_steps_per_epoch}", *prof.overrides]
-    teacher_o = [*common, "train.stage=teacher", f"train.epochs={prof.teacher_epochs}", *TEACHER_OVERRIDES, *extra]
-    teacher_dir = Path(out).absolute() / "runs" / "teacher"
+    teacher_stage = [*common, "train.stage=teacher", f"train.epochs={prof.teacher_epochs}"]
+    teacher_o = [*teacher_stage, *TEACHER_OVERRIDES, *extra]
+    distill = distillation_teacher(preset)
+    teacher_dir = Path(out).absolute() / "runs" / distill
 
     def student(method: str, seed: int, more: Sequence[str] = ()) -> list[str]:
         o = [*common, "train.stage=student", f"model.preset={STUDENTS[method]}", "model.overrides={}"]
@@ -227,26 +252,38 @@ def build_plan(
 
     steps = [Step("data", "data", group="pilot")]
     pilot_tests = []
-    for run, method, o in (("teacher", "teacher", teacher_o), ("bhvit_s0", "bhvit", student("bhvit", 0))):
-        tr, te = _run_steps(run, method, 0, o, ["data"], "pilot")
+    distill_o = [*teacher_stage, *FP_TEACHER, *extra] if prof.fp_teacher else teacher_o
+    for run, o in ((distill, distill_o), ("bhvit_s0", student("bhvit", 0))):
+        tr, te = _run_steps(run, RUN_METHODS.get(run, "bhvit"), 0, o, ["data"], "pilot")
         steps += [tr, _validation_step(tr)]
         pilot_tests.append(te)
-    steps.append(Step("pilot", "pilot", depends=("eval/validation/teacher", "eval/validation/bhvit_s0"), group="pilot"))
+    steps.append(
+        Step("pilot", "pilot", depends=(f"eval/validation/{distill}", "eval/validation/bhvit_s0"), group="pilot")
+    )
     steps += pilot_tests
     after = ["pilot"]
+    if distill != "teacher":  # real DiffLoc stays in the comparison as a baseline
+        steps += _run_steps("teacher", "teacher", 0, teacher_o, after, "main")
     for method in ("reactnet", "binaryvit"):
         steps += _run_steps(method, method, 0, student(method, 0), after, "main")
     for seed in range(seeds):
         if seed > 0:
             steps += _run_steps(f"bhvit_s{seed}", "bhvit", seed, student("bhvit", seed), after, "main")
-        steps += _run_steps(f"biloc_s{seed}", "biloc", seed, student("biloc", seed), after + ["train/teacher"], "main")
+        steps += _run_steps(
+            f"biloc_s{seed}", "biloc", seed, student("biloc", seed), after + [f"train/{distill}"], "main"
+        )
     if ablation:
         for l1, l2 in ABLATION_GRID:
             name = f"biloc_l1_{l1:g}_l2_{l2:g}"
             o = student("biloc", 0, [f"aux.lambda1={l1}", f"aux.lambda2={l2}"])
-            steps += _run_steps(name, "biloc", 0, o, after + ["train/teacher"], "ablation", optional=True)
+            steps += _run_steps(name, "biloc", 0, o, after + [f"train/{distill}"], "ablation", optional=True)
     check_order(steps)
     return Plan(Path(out), preset, steps)
+
+
+def distillation_teacher(preset: str) -> str:
+    """The run of ``preset``'s plan that BiLoc distils from and the pilot measures against."""
+    return FP_TEACHER_RUN if PROFILES[preset].fp_teacher else "teacher"
 
 
 def select(plan: Plan, only: Sequence[str] | None = None, include_optional: bool = False) -> list[Step]:
@@ -557,4 +594,4 @@ def _pilot(plan: Plan) -> dict:
         except (OSError, KeyError, ValueError) as err:
             raise ExperimentError(f"pilot: cannot read {path}: {err}") from err
 
-    return pilot_checks(rows("teacher"), rows("bhvit_s0"))
+    return pilot_checks(rows(distillation_teacher(plan.preset)), rows("bhvit_s0"))

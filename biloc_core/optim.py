@@ -26,14 +26,15 @@ def build_adamw(
 ) -> torch.optim.AdamW:
     """AdamW over the trainable parameters of ``modules`` in three groups (names kept in ``group["name"]``):
 
-    "decay": real-valued weight matrices/kernels (ndim >= 2) with ``weight_decay``; "binary": weights of modules
-    whose class name contains "Binary" with ``binary_weight_decay``; "no_decay": biases, norms, scales (ndim < 2).
+    "decay": real-valued weight matrices/kernels (ndim >= 2) with ``weight_decay``; "binary": weights of binary
+    multiply-accumulate sites (modules with ``binary = True``) with ``binary_weight_decay``; "no_decay": biases,
+    norms, scales (ndim < 2).
     """
     decay, binary, no_decay = [], [], []
     seen: set[int] = set()
     for module in modules:
         for sub in module.modules():
-            is_binary = "binary" in type(sub).__name__.lower()
+            is_binary = bool(getattr(sub, "binary", False))
             for p in sub.parameters(recurse=False):
                 if not p.requires_grad or id(p) in seen:
                     continue

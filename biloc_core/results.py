@@ -23,7 +23,8 @@ import numpy as np
 from biloc_core.errors import ExperimentError
 
 METHOD_LABELS: dict[str, str] = {
-    "teacher": "DiffLoc teacher (real-valued)",
+    "teacher": "DiffLoc (real-valued)",
+    "bhvit_fp": "BHViT full precision (real-valued)",
     "reactnet": "ReActNet",
     "binaryvit": "BinaryViT",
     "bhvit": "BHViT",
@@ -31,11 +32,15 @@ METHOD_LABELS: dict[str, str] = {
 }
 METHOD_PRESETS: dict[str, str] = {
     "teacher": "diffloc-t",
+    "bhvit_fp": "bhvit-fp-t",
     "reactnet": "reactnet-t",
     "binaryvit": "binaryvit-t",
     "bhvit": "bhvit-t",
     "biloc": "biloc-t",
 }
+
+#: Methods trained in the teacher stage (``train.stage=teacher``).
+TEACHER_METHODS = ("teacher", "bhvit_fp")
 
 #: How augmented labels differ from DiffLoc's, where a run augments (``augmentation_deviation``).
 CORRECTED_LABELS = (
@@ -355,7 +360,12 @@ def build_results(
         text.append("")
     if missing:
         text += ["## Missing", "", "Runs without test predictions yet: " + ", ".join(missing) + ".", ""]
-    deviations = [scale_deviation(exp, plan.get("preset"), runs), augmentation_deviation(exp, runs), *DEVIATIONS]
+    deviations = [
+        scale_deviation(exp, plan.get("preset"), runs),
+        teacher_deviation(plan),
+        augmentation_deviation(exp, runs),
+        *DEVIATIONS,
+    ]
     text += ["## Deviations from the paper", "", *[f"- {d}" for d in deviations], ""]
     md.write_text("\n".join(text))
     return {
@@ -483,6 +493,31 @@ def _lambdas(exp: Path, run: str, overrides: Sequence[str]) -> tuple[float, floa
     return float(v["aux.lambda1"]), float(v["aux.lambda2"])
 
 
+def distilled_teacher(plan: dict) -> str | None:
+    """The run the pilot measured against and BiLoc distils from: the pilot step's dependency on a validation
+    evaluation other than ``bhvit_s0`` (None for a plan without a pilot)."""
+    for step in plan.get("steps", []):
+        if step["kind"] == "pilot":
+            for dep in step["depends"]:
+                run = dep.removeprefix("eval/validation/")
+                if run != dep and run != "bhvit_s0":
+                    return run
+    return None
+
+
+def teacher_deviation(plan: dict) -> str:
+    """Which teacher BiLoc distils from (the paper: DiffLoc with DINOv2) and, where it is not DiffLoc, why."""
+    run = distilled_teacher(plan)
+    if run in (None, "teacher"):
+        return "Teacher: BiLoc distils from the real-valued DiffLoc-t run (`teacher`), as the paper from DiffLoc."
+    return (
+        f"Teacher: BiLoc distils from `{run}`, BHViT's full-precision twin (preset `bhvit-fp-t`: the student's "
+        "network with every binary site real), not from DiffLoc, and the pilot measures the binarization cost against "
+        "it. The from-scratch DiffLoc-t (`teacher`, kept as a baseline row) localised the places the training drives "
+        'passed worse than the binary BHViT student (docs/training.md, "The teacher").'
+    )
+
+
 def augmentation_deviation(exp: Path, runs: Sequence[dict]) -> str:
     """Whether the runs augmented, from their ``augment.enabled`` (``_run_values``; runs where it is unknown are
     left out): DiffLoc trains with random rotations and translations, so runs without them deviate."""
@@ -515,7 +550,7 @@ def scale_deviation(exp: Path, preset: str | None, runs: Sequence[dict]) -> str:
         v = _run_values(exp, s["run"], s["overrides"], {"train.batch_size": None, "train.epochs": None})
         if s["group"] == "ablation" or None in v.values():  # a run neither trained here nor given both values
             continue
-        seen["teacher" if s["method"] == "teacher" else "students"].add(
+        seen["teacher" if s["method"] in TEACHER_METHODS else "students"].add(
             (int(v["train.batch_size"]), int(v["train.epochs"]))
         )
     parts = []
@@ -526,5 +561,5 @@ def scale_deviation(exp: Path, preset: str | None, runs: Sequence[dict]) -> str:
     trained = f" ({'; '.join(parts)}; the paper: batch 50, 200 epochs)" if parts else ""
     return (
         f"CPU scale: the `-t` model presets (widths x 1/8, depths x 1/2), {where} instead of Oxford / NCLT"
-        f"{trained}, config/simtown.yaml; the teacher uses the patch stem instead of the ConvStem."
+        f"{trained}, config/simtown.yaml; DiffLoc-t uses the patch stem instead of the ConvStem."
     )

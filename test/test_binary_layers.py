@@ -6,8 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+from biloc_core.binary.attention import BinarySelfAttention
 from biloc_core.binary.layers import (
     BinaryConv2d,
     BinaryLinear,
@@ -21,7 +23,9 @@ from biloc_core.binary.layers import (
     grid_to_tokens,
     tokens_to_grid,
 )
+from biloc_core.complexity import count_macs
 from biloc_core.errors import ConfigError
+from biloc_core.optim import build_adamw
 
 pytestmark = pytest.mark.usefixtures("float64_default")
 
@@ -128,6 +132,41 @@ def test_binary_conv2d_matches_reference(groups, dilation, padding, stride):
     xb = np_sign(x_np - conv.binarize_input.beta.detach().numpy().reshape(1, -1, 1, 1))
     ref = np_conv2d(xb, wb, stride, padding, dilation, groups) + conv.bias.detach().numpy().reshape(1, -1, 1, 1)
     np.testing.assert_allclose(conv(torch.tensor(x_np)).detach().numpy(), ref, atol=1e-10)
+
+
+def test_real_mode_layers_are_plain_real_layers():
+    """weight_mode / input_binarizer "real": the layer computes F.linear / F.conv2d of the real input and weight,
+    with the real gradients; it is no binary site (cost counters, AdamW's binary group, binary attention)."""
+    torch.manual_seed(3)
+    x = torch.randn(4, 6, requires_grad=True)
+    lin = BinaryLinear(6, 5, bias=True, weight_mode="real", input_binarizer="real")
+    ref = nn.Linear(6, 5)
+    ref.load_state_dict(lin.state_dict())
+    xr = x.detach().clone().requires_grad_(True)
+    lin(x).pow(2).sum().backward()
+    ref(xr).pow(2).sum().backward()
+    torch.testing.assert_close(lin(x), ref(xr), rtol=0, atol=0)
+    torch.testing.assert_close(lin.weight.grad, ref.weight.grad)
+    torch.testing.assert_close(x.grad, xr.grad)
+    conv = BinaryConv2d(8, 8, 3, padding=1, groups=4, weight_mode="real", input_binarizer="real")
+    img = torch.randn(2, 8, 5, 7)
+    torch.testing.assert_close(conv(img), F.conv2d(img, conv.weight, None, 1, 1, 1, 4), rtol=0, atol=0)
+    assert lin.binary is False and conv.binary is False
+    # a binary weight with real inputs (or the reverse) is not a binary product either
+    assert BinaryLinear(6, 5, weight_mode="real").binary is False
+    assert BinaryLinear(6, 5, input_binarizer="real").binary is False
+    groups = {
+        g["name"]: g["params"] for g in build_adamw([nn.Sequential(lin, BinaryLinear(5, 3))], 1e-3, 0.01).param_groups
+    }
+    assert any(p is lin.weight for p in groups["decay"]) and not any(p is lin.weight for p in groups["binary"])
+    # attention with real Q / K / V: both products real, however the probabilities are quantized
+    att = BinarySelfAttention(8, 2, attn_quant="none", weight_mode="real", input_binarizer="real", qkv_binarizer="real")
+    assert type(att.qk_matmul) is Matmul and type(att.av_matmul) is Matmul
+    with count_macs(att) as counted:
+        att(torch.randn(2, 6, 8))
+    assert sum(counted.binary.values()) == 0 and sum(counted.real.values()) > 0
+    with pytest.raises(ConfigError, match="or be 'real'"):
+        BinarySelfAttention(8, 2, qkv_binarizer="none")
 
 
 def test_matmul_modules_and_macs():

@@ -92,6 +92,19 @@ def test_deploy_matches_training_model(name: str, tmp_path: Path) -> None:
     assert in_torch == 0 and in_c == sum(counted.binary.values()) > 0
 
 
+def test_full_precision_twin_deploys_with_its_layers_real(tmp_path: Path) -> None:
+    """bhvit-fp-t's real-mode binary-class layers stay torch layers (no sign packing): same outputs, no kernel MAC."""
+    model = _briefly_trained("bhvit-fp-t")
+    path = tmp_path / "fp.deploy.safetensors"
+    export_deploy(model, _info("bhvit-fp-t"), path)
+    dm, _ = load_deploy(path)
+    image = torch.randn(1, 5, 32, 512)
+    with torch.no_grad():
+        assert _rel(model.encode(image), dm.encode(image)) <= 1e-5
+    assert not any(type(m).__name__.startswith("Kernel") for m in dm.modules())
+    assert binary_mac_share(dm, lambda: dm.encode(image)) == (0, 0)
+
+
 def test_paper_scale_file_size_within_ten_percent_of_memory_figure(tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = build_model(get_config("biloc")).eval()

@@ -15,10 +15,13 @@ from biloc_core.cli import main
 from biloc_core.errors import ExperimentError
 from biloc_core.evaluate import Predictions
 from biloc_core.experiment import (
+    FP_TEACHER,
     PROFILES,
+    TEACHER_OVERRIDES,
     Backend,
     build_plan,
     check_order,
+    distillation_teacher,
     estimate_minutes,
     execute,
     pilot_checks,
@@ -27,7 +30,15 @@ from biloc_core.experiment import (
     train_frames,
 )
 from biloc_core.geometry import quat_from_euler
-from biloc_core.results import CORRECTED_LABELS, DEVIATIONS, augmentation_deviation, build_results, markdown_pilot
+from biloc_core.results import (
+    CORRECTED_LABELS,
+    DEVIATIONS,
+    augmentation_deviation,
+    build_results,
+    distilled_teacher,
+    markdown_pilot,
+    teacher_deviation,
+)
 
 from synthetic_drives import tiny_recipe, write_drive
 
@@ -55,6 +66,7 @@ def test_plan_holds_the_comparison_in_dependency_order(tmp_path) -> None:
     check_order(plan.steps)  # every dependency earlier, names unique
     trains = {s.run: s for s in plan.steps if s.kind == "train"}
     assert set(trains) == {
+        "bhvit_fp",
         "teacher",
         "bhvit_s0",
         "bhvit_s1",
@@ -69,12 +81,19 @@ def test_plan_holds_the_comparison_in_dependency_order(tmp_path) -> None:
         "biloc_l1_0.8_l2_0",
         "biloc_l1_0.8_l2_0.2",
     }
-    # the pilot: teacher + seed-0 BHViT on the validation drives, before every other training run
-    assert plan.step("pilot").depends == ("eval/validation/teacher", "eval/validation/bhvit_s0")
+    # standard's teacher is BHViT's full-precision twin: the pilot measures against it and BiLoc distils from it;
+    # DiffLoc-t (the recipe's model) stays as the baseline run "teacher", with the same teacher recipe
+    assert distillation_teacher("standard") == "bhvit_fp" and distillation_teacher("small") == "teacher"
+    assert "model.preset=bhvit-fp-t" in trains["bhvit_fp"].overrides
+    assert not any(o.startswith("model.preset") for o in trains["teacher"].overrides)
+    assert set(trains["bhvit_fp"].overrides) ^ set(trains["teacher"].overrides) == {*FP_TEACHER, *TEACHER_OVERRIDES}
+    assert trains["teacher"].group == "main" and "pilot" in trains["teacher"].depends
+    # the pilot: the teacher + seed-0 BHViT on the validation drives, before every other training run
+    assert plan.step("pilot").depends == ("eval/validation/bhvit_fp", "eval/validation/bhvit_s0")
     assert names.index("pilot") < min(names.index(f"train/{r}") for r in ("reactnet", "binaryvit", "biloc_s0"))
-    for run in ("reactnet", "binaryvit", "bhvit_s1", "biloc_s2"):
+    for run in ("teacher", "reactnet", "binaryvit", "bhvit_s1", "biloc_s2"):
         assert "pilot" in trains[run].depends
-    assert "train/teacher" in trains["biloc_s1"].depends
+    assert "train/bhvit_fp" in trains["biloc_s1"].depends
     # every run is scored on the test drives after the pilot
     for run in trains:
         ev = plan.step(f"eval/test/{run}")
@@ -82,11 +101,12 @@ def test_plan_holds_the_comparison_in_dependency_order(tmp_path) -> None:
     # same data and epochs for all students; only BiLoc has the auxiliary objective with the teacher
     std = PROFILES["standard"]
     for run, s in trains.items():
-        epochs = std.teacher_epochs if run == "teacher" else std.student_epochs
+        epochs = std.teacher_epochs if run in ("teacher", "bhvit_fp") else std.student_epochs
         assert f"train.epochs={epochs}" in s.overrides
         assert ("aux.enabled=true" in s.overrides) == run.startswith("biloc")
-        assert ("train.pose_head_weight=1.0" in s.overrides) == (run == "teacher")  # students: the paper's losses
-    assert f"train.teacher={(tmp_path / 'runs' / 'teacher').absolute()}" in trains["biloc_s0"].overrides
+        # DiffLoc-t's pose head stands in for DINOv2; the twin and the students: the paper's losses
+        assert ("train.pose_head_weight=1.0" in s.overrides) == (run == "teacher")
+    assert f"train.teacher={(tmp_path / 'runs' / 'bhvit_fp').absolute()}" in trains["biloc_s0"].overrides
     assert "model.preset=reactnet-t" in trains["reactnet"].overrides
     assert {trains[f"bhvit_s{i}"].seed for i in range(3)} == {0, 1, 2}
     # optional ablation runs are left out unless asked for; --only pulls in dependencies
@@ -96,8 +116,8 @@ def test_plan_holds_the_comparison_in_dependency_order(tmp_path) -> None:
     only = [s.name for s in select(plan, ["biloc_s1"])]
     assert only == [
         "data",
-        "train/teacher",
-        "eval/validation/teacher",
+        "train/bhvit_fp",
+        "eval/validation/bhvit_fp",
         "train/bhvit_s0",
         "eval/validation/bhvit_s0",
         "pilot",
@@ -106,6 +126,9 @@ def test_plan_holds_the_comparison_in_dependency_order(tmp_path) -> None:
     ]
     with pytest.raises(ExperimentError, match="no such run"):
         select(plan, ["resnet"])
+    small = build_plan(tmp_path, "small", seeds=1, ablation=False)  # small keeps DiffLoc-t as its teacher
+    assert small.step("pilot").depends == ("eval/validation/teacher", "eval/validation/bhvit_s0")
+    assert f"train.teacher={(tmp_path / 'runs' / 'teacher').absolute()}" in small.step("train/biloc_s0").overrides
     one_seed = build_plan(tmp_path, "tiny", seeds=1, ablation=False)
     assert [s.run for s in one_seed.steps if s.kind == "train"] == [
         "teacher",
@@ -397,13 +420,13 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     avg_r = [np.mean([truth[r][s][1] for s in ("test_00", "test_01")]) for r in ("biloc_s0", "biloc_s1")]
     assert acc["BiLoc (BHViT + aux)"]["average"]["r_deg"] == pytest.approx(np.mean(avg_r), abs=1e-5)
     assert acc["BiLoc (BHViT + aux)"]["average"]["seeds"] == 2
-    t_teacher = acc["DiffLoc teacher (real-valued)"]["average"]
+    t_teacher = acc["DiffLoc (real-valued)"]["average"]
     assert t_teacher["t_std"] is None and t_teacher["seeds"] == 1
     assert "ReActNet" not in acc and set(res["missing"]) == {"reactnet", "binaryvit"}
     assert res["baselines"]["mean training pose"]["average"]["t_m"] == pytest.approx(10.0)
     assert res["baselines"]["Scan Context retrieval"]["test_00"]["t_m"] == pytest.approx(4.0)
-    assert set(res["controls"]) == {"DiffLoc teacher (real-valued), shuffled features"}  # only its predictions have one
-    assert res["controls"]["DiffLoc teacher (real-valued), shuffled features"]["average"]["t_m"] == pytest.approx(25.0)
+    assert set(res["controls"]) == {"DiffLoc (real-valued), shuffled features"}  # only its predictions have one
+    assert res["controls"]["DiffLoc (real-valued), shuffled features"]["average"]["t_m"] == pytest.approx(25.0)
     abl = {a["run"]: a for a in res["ablation"]}
     assert abl["biloc_l1_0.4_l2_0.05"]["lambda1"] == 0.4 and abl["biloc_s0"]["lambda1"] == 0.8
     want = np.mean([truth["biloc_l1_0.4_l2_0.05"][s][0] for s in ("test_00", "test_01")])
@@ -418,6 +441,11 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     assert (
         "No augmentation: every run trained with `augment.enabled` false" in text and "corrected augmentation" in text
     )
+    # which teacher BiLoc distilled from, read from the plan's pilot: tiny's DiffLoc-t; standard's full-precision BHViT
+    assert "Teacher: BiLoc distils from the real-valued DiffLoc-t run (`teacher`)" in text
+    standard = build_plan(exp, "standard", seeds=1).to_dict()
+    assert distilled_teacher(standard) == "bhvit_fp" and distilled_teacher({"steps": []}) is None
+    assert teacher_deviation(standard).startswith("Teacher: BiLoc distils from `bhvit_fp`, BHViT's full-precision")
     runs = [{"run": "a", "overrides": ["augment.enabled=true"]}, {"run": "b", "overrides": ["augment.enabled=false"]}]
     assert augmentation_deviation(exp, runs).endswith("augmented runs: a; the others trained without augmentation.")
     assert augmentation_deviation(exp, runs[:1]) == CORRECTED_LABELS

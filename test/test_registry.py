@@ -21,9 +21,9 @@ from biloc_core.models.registry import (
 
 
 def test_preset_names() -> None:
-    assert list(PAPER_PRESETS) == ["diffloc", "reactnet", "binaryvit", "bhvit", "biloc"]
+    assert list(PAPER_PRESETS) == ["diffloc", "reactnet", "binaryvit", "bhvit", "biloc", "bhvit-fp"]
     assert list(CPU_PRESETS) == [f"{n}-t" for n in PAPER_PRESETS]
-    assert preset_names()[:5] == list(PAPER_PRESETS)
+    assert preset_names()[:6] == list(PAPER_PRESETS)
     with pytest.raises(ConfigError, match="known presets"):
         get_config("resnet")
 
@@ -32,6 +32,35 @@ def test_biloc_is_bhvit_architecture() -> None:
     a, b = get_config("biloc").to_dict(), get_config("bhvit").to_dict()
     a.pop("name"), b.pop("name")
     assert a == b
+
+
+def test_bhvit_fp_is_bhvit_with_every_binary_site_real() -> None:
+    """bhvit-fp: BHViT's network and the real decoder; its parameters are BHViT's but the binarizers' and the
+    attention quantizers' (same names and shapes), and it has no binary site."""
+    fp, bh = get_config("bhvit-fp-t"), get_config("bhvit-t")
+    assert fp.backbone.kind == "bhvit" and fp.decoder == get_config("diffloc-t").decoder
+    assert {k: v for k, v in fp.backbone.kwargs.items() if k not in bh.backbone.kwargs} == {
+        "weight_mode": "real",
+        "input_binarizer": "real",
+        "qkv_binarizer": "real",
+        "attn_quant": "none",
+    }
+    torch.manual_seed(0)
+    fp_net, bh_net = build_model(fp).backbone, build_model(bh).backbone
+    fp_shapes = {k: v.shape for k, v in fp_net.state_dict().items()}
+    bh_shapes = {k: v.shape for k, v in bh_net.state_dict().items()}
+    extra = set(bh_shapes) - set(fp_shapes)
+    assert set(fp_shapes) < set(bh_shapes) and all(fp_shapes[k] == bh_shapes[k] for k in fp_shapes)
+    assert {k.split(".")[-2] for k in extra} == {
+        "binarize",
+        "binarize_input",
+        "bin_q",
+        "bin_k",
+        "bin_v",
+        "attn_quantizer",
+    }
+    assert not any(getattr(m, "binary", False) for m in fp_net.modules())
+    assert sum(getattr(m, "binary", False) for m in bh_net.modules()) > 20
 
 
 @pytest.mark.parametrize("name", preset_names())

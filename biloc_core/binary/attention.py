@@ -24,7 +24,13 @@ from biloc_core.binary.layers import (
     grid_to_tokens,
     tokens_to_grid,
 )
-from biloc_core.binary.quantizers import ATTENTION_QUANTIZERS, RPReLU, make_attention_quantizer, make_input_binarizer
+from biloc_core.binary.quantizers import (
+    ATTENTION_QUANTIZERS,
+    REAL,
+    RPReLU,
+    make_attention_quantizer,
+    make_input_binarizer,
+)
 from biloc_core.errors import ConfigError
 
 
@@ -40,7 +46,8 @@ class BinarySelfAttention(nn.Module):
         ``P = softmax(Q K^T / sqrt(d_head))`` (real), quantized by ``attn_quant`` ("none" keeps P real,
         "1bit" = BinaryViT, "2bit" = BHViT);
         ``out = RPReLU_c(norm_c(P V) + q + up(k) + up(v))`` (up = nearest upsampling back to the grid when reduced).
-    Binary products: Q K^T always; P V when P is quantized (with "none" P V is counted as a real product).
+    Binary products: Q K^T unless ``qkv_binarizer`` is "real"; P V when P is quantized and V binary (otherwise
+    P V is counted as a real product).
     Pseudo-gradients: those of the binarizers and of the attention quantizer.
     Sources: Phuoc-Hoan-Le/BinaryViT ``modeling_qvit_extra_res_pyramid.py`` ``ViTSelfAttention``;
     IMRL/BHViT ``BHViT.py`` ``BHViTSelfAttention``.
@@ -48,7 +55,7 @@ class BinarySelfAttention(nn.Module):
     Args:
         dim: token width D; num_heads: heads (D divisible by it);
         attn_quant: "none" | "1bit" | "2bit"; weight_mode, input_binarizer: of every BinaryLinear;
-        qkv_binarizer: "eq1" | "rsign" for Q, K, V; norm: "bn" | "ln";
+        qkv_binarizer: "eq1" | "rsign" for Q, K, V ("real": kept real); norm: "bn" | "ln";
         kv_reduction: (rh, rw) K/V average-pool reduction (needs ``hw`` at forward); attn_dropout: on P.
     """
 
@@ -70,7 +77,9 @@ class BinarySelfAttention(nn.Module):
         if attn_quant not in ATTENTION_QUANTIZERS:
             raise ConfigError(f"attention quantizer must be one of {ATTENTION_QUANTIZERS}, found {attn_quant!r}")
         if qkv_binarizer == "none":
-            raise ConfigError("qkv_binarizer must binarize ('eq1' or 'rsign'); Q, K and V are real before it")
+            raise ConfigError(
+                "qkv_binarizer must binarize ('eq1' or 'rsign') or be 'real'; Q, K and V are real before it"
+            )
         self.dim = dim
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
@@ -90,9 +99,10 @@ class BinarySelfAttention(nn.Module):
         self.bin_q = make_input_binarizer(qkv_binarizer, dim, -1)
         self.bin_k = make_input_binarizer(qkv_binarizer, dim, -1)
         self.bin_v = make_input_binarizer(qkv_binarizer, dim, -1)
-        self.qk_matmul = BinaryMatmul(planes=1)
+        binary_qkv = qkv_binarizer != REAL
+        self.qk_matmul = BinaryMatmul(planes=1) if binary_qkv else Matmul()
         self.attn_quantizer = make_attention_quantizer(attn_quant, num_heads)
-        if self.attn_quantizer is None:
+        if self.attn_quantizer is None or not binary_qkv:
             self.av_matmul: Matmul = Matmul()
         else:
             self.av_matmul = BinaryMatmul(planes=self.attn_quantizer.planes_count)

@@ -1,8 +1,10 @@
 """Binary layers: BinaryLinear, BinaryConv2d, activation x activation products (BinaryMatmul), binary patch
 merging, and the real-valued helpers the binary blocks keep (token norms, LayerScale, frame pooling).
 
-A module with the class attribute ``binary = True`` is a binary multiply-accumulate site: cost counters count its
-MACs as BOPs; real ``nn.Linear`` / ``nn.Conv2d`` and :class:`Matmul` (``binary = False``) are FLOPs.
+A module with the attribute ``binary = True`` is a binary multiply-accumulate site: cost counters count its MACs as
+BOPs; real ``nn.Linear`` / ``nn.Conv2d`` and :class:`Matmul` (``binary = False``) are FLOPs. A BinaryLinear /
+BinaryConv2d built with ``weight_mode="real"`` or ``input_binarizer="real"`` (a full-precision twin) sets
+``binary = False`` on the instance: it is a real layer.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from biloc_core.binary.quantizers import (
+    REAL,
     WEIGHT_MODES,
     RPReLU,
     binarize_weight,
@@ -39,11 +42,13 @@ class BinaryLinear(nn.Linear):
     The weight is binarized per output channel by :func:`binarize_weight` with ``weight_mode``
     ("eq2" = BiLoc Eq. 2, "ste" = unscaled STE of the ReActNet/BinaryViT/BHViT code, "centred" = BinaryViT/BHViT).
     The product of {-1, +1} inputs and ±rho weights is a binary MAC (XNOR-popcount) scaled per output channel.
-    Pseudo-gradients: those of the two binarizers. Sources: BiLoc Eqs. 1-2; BinaryViT/BHViT ``QuantizeLinear``.
+    ``weight_mode="real"`` and ``input_binarizer="real"`` leave weight / input in full precision (``binary`` is
+    then False: a real layer). Pseudo-gradients: those of the two binarizers.
+    Sources: BiLoc Eqs. 1-2; BinaryViT/BHViT ``QuantizeLinear``.
 
     Args:
         in_features, out_features: sizes; bias: add a real bias (default False, as the anchors).
-        weight_mode: one of :data:`WEIGHT_MODES`; input_binarizer: one of "eq1", "rsign", "none".
+        weight_mode: one of :data:`WEIGHT_MODES`; input_binarizer: one of "eq1", "rsign", "none", "real".
     Shapes: (..., in_features) -> (..., out_features).
     """
 
@@ -61,6 +66,7 @@ class BinaryLinear(nn.Linear):
         super().__init__(in_features, out_features, bias=bias)
         self.weight_mode = weight_mode
         self.input_binarizer = input_binarizer
+        self.binary = weight_mode != REAL and input_binarizer != REAL
         self.binarize_input = make_input_binarizer(input_binarizer, in_features, channel_dim=-1)
 
     def binary_weight(self) -> torch.Tensor:
@@ -80,6 +86,7 @@ class BinaryConv2d(nn.Conv2d):
     Forward: ``conv2d(binarize(x), binarize_weight(W)) + b``; the input binarizer works per input channel (dim 1):
     "eq1" (BiLoc Eq. 1), "rsign" (ReActNet) or "none" (input ALREADY in {-1, +1}). Zero padding adds zeros to
     the binary input, as the anchors' code does. Weight binarizer per output channel (``weight_mode``).
+    "real" weight mode / input binarizer: full precision, as in :class:`BinaryLinear`.
     Pseudo-gradients: those of the two binarizers. Sources: BiLoc Eqs. 1-2; BHViT/BinaryViT ``QuantizeConv2d``.
 
     Args: as ``nn.Conv2d`` (padding an int, a pair or "same"), plus weight_mode and input_binarizer.
@@ -114,6 +121,7 @@ class BinaryConv2d(nn.Conv2d):
         )
         self.weight_mode = weight_mode
         self.input_binarizer = input_binarizer
+        self.binary = weight_mode != REAL and input_binarizer != REAL
         self.binarize_input = make_input_binarizer(input_binarizer, in_channels, channel_dim=1)
 
     def binary_weight(self) -> torch.Tensor:

@@ -22,12 +22,18 @@ try:  # one-pass C loops of the attention quantizers (built by setup.py); the to
 except ImportError:  # pragma: no cover - a source tree without the built extension
     _attnquant = None
 
-#: Weight binarizer modes accepted by :func:`binarize_weight` and the binary layers.
-WEIGHT_MODES: tuple[str, ...] = ("eq2", "ste", "centred")
+#: Weight binarizer modes accepted by :func:`binarize_weight` and the binary layers; "real" keeps the weight in full
+#: precision (a layer with real weights and real inputs is an ordinary real layer: the full-precision twin of a
+#: binary architecture, e.g. the ``bhvit-fp`` teacher).
+WEIGHT_MODES: tuple[str, ...] = ("eq2", "ste", "centred", "real")
 
 #: Input binarizers accepted by the binary layers: Eq. 1 with learnable alpha and beta, ReActNet's RSign
-#: (learnable beta, alpha fixed to 1) and "none" (the caller passes values that are already in {-1, +1}).
-INPUT_BINARIZERS: tuple[str, ...] = ("eq1", "rsign", "none")
+#: (learnable beta, alpha fixed to 1), "none" (the caller passes values that are already in {-1, +1}) and "real"
+#: (the input stays real: no binarizer, for full-precision twins).
+INPUT_BINARIZERS: tuple[str, ...] = ("eq1", "rsign", "none", "real")
+
+#: The name of the full-precision choice in WEIGHT_MODES and INPUT_BINARIZERS.
+REAL = "real"
 
 #: Attention-matrix quantizers: none (real softmax probabilities), BinaryViT's 1 bit, BHViT's 2 bits.
 ATTENTION_QUANTIZERS: tuple[str, ...] = ("none", "1bit", "2bit")
@@ -164,13 +170,14 @@ class RSign(BinaryActivation):
 def make_input_binarizer(kind: str, channels: int, channel_dim: int) -> nn.Module:
     """The input binarizer named ``kind`` (one of :data:`INPUT_BINARIZERS`) for ``channels`` on ``channel_dim``.
 
-    "eq1" -> :class:`BinaryActivation`, "rsign" -> :class:`RSign`, "none" -> ``nn.Identity`` (input already binary).
+    "eq1" -> :class:`BinaryActivation`, "rsign" -> :class:`RSign`, "none" -> ``nn.Identity`` (input already binary),
+    "real" -> ``nn.Identity`` (the input stays real-valued).
     """
     if kind == "eq1":
         return BinaryActivation(channels, channel_dim=channel_dim)
     if kind == "rsign":
         return RSign(channels, channel_dim=channel_dim)
-    if kind == "none":
+    if kind in ("none", REAL):
         return nn.Identity()
     raise ConfigError(f"input binarizer must be one of {INPUT_BINARIZERS}, found {kind!r}")
 
@@ -260,11 +267,14 @@ def binarize_weight(w: torch.Tensor, mode: str = "ste") -> torch.Tensor:
     - "centred" (BinaryViT / BHViT ``QuantizeLinear`` / ``QuantizeConv2d``): ``W' = W - rowmean(W)``; forward
       ``rho * sign(W')`` with ``rho = mean|W|`` taken BEFORE centring; backward ``g' = dL/dW_b * [|W'| <= 1]``
       through the centring: ``dL/dW = g' - rowmean(g')``.
+    - "real": no binarization; ``w`` itself is returned (full-precision twin).
 
     Returns the binarized weight of ``w``'s shape (values ±rho per output channel).
     """
     if mode not in WEIGHT_MODES:
         raise ConfigError(f"weight mode must be one of {WEIGHT_MODES}, found {mode!r}")
+    if mode == REAL:
+        return w
     rho = weight_scale(w)
     if mode == "centred":
         w = w - w.mean(dim=tuple(range(1, w.dim())), keepdim=True)

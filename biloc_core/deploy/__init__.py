@@ -176,7 +176,7 @@ def decision_flips(train_model: nn.Module, deploy_model: nn.Module, run: Callabl
     deploy_signs: dict[str, list[torch.Tensor]] = {}
     handles = []
     for name, m in train_model.named_modules():
-        if isinstance(m, (BinaryLinear, BinaryConv2d)):
+        if isinstance(m, (BinaryLinear, BinaryConv2d)) and m.binary:
 
             def th(mod: nn.Module, inputs: tuple[Any, ...], _out: Any, name: str = name) -> None:
                 train_signs.setdefault(name, []).append(sign_pm1(mod.binarize_input(inputs[0])).flatten())

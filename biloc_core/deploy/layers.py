@@ -353,6 +353,8 @@ def convert_binary_layers(model: nn.Module, threads: int = 1, *, empty: bool = F
     for parent in list(model.modules()):
         for name, child in list(parent.named_children()):
             new: nn.Module | None = None
+            if isinstance(child, (BinaryLinear, BinaryConv2d)) and not child.binary:
+                continue  # a full-precision twin's layer (weight_mode / input "real") runs as the torch layer it is
             if isinstance(child, BinaryLinear):
                 offset = _input_offset(child.binarize_input)
                 new = (

@@ -44,7 +44,7 @@ from biloc_core.binary.layers import (
     grid_to_tokens,
     tokens_to_grid,
 )
-from biloc_core.binary.quantizers import RPReLU, make_input_binarizer
+from biloc_core.binary.quantizers import REAL, RPReLU, make_input_binarizer
 from biloc_core.errors import ConfigError
 from biloc_core.models.binaryvit import PyramidBackbone, _per_stage
 
@@ -92,7 +92,8 @@ class MSGDC(nn.Module):
     Forward on a grid x (B, C, H, W): ``b = binarize(x)`` (one shared learnable threshold, ``input_binarizer``);
     ``y_d = RPReLU_d(BinaryConv2d_{3x3, groups 4, dilation d}(pad_d(b)))`` for d in ``dilations``;
     ``out = norm(sum_d y_d)`` -> (B, C, H, W). pad_d pads W circularly and H with zeros by d.
-    The convs take the already-binary ``b`` (their ``input_binarizer`` is "none") and have a real bias.
+    The convs take the already-binary ``b`` (their ``input_binarizer`` is "none") and have a real bias. With
+    ``input_binarizer="real"`` (full-precision twin) ``b = x`` and the convs are real.
     """
 
     def __init__(
@@ -108,12 +109,13 @@ class MSGDC(nn.Module):
         if dim % groups:
             raise ConfigError(f"MSGDC needs dim divisible by groups {groups}, found {dim}")
         if input_binarizer == "none":
-            raise ConfigError("MSGDC binarizes its real input: input_binarizer must be 'eq1' or 'rsign'")
+            raise ConfigError("MSGDC binarizes its real input: input_binarizer must be 'eq1', 'rsign' or 'real'")
         self.dilations = tuple(int(d) for d in dilations)
         self.binarize = make_input_binarizer(input_binarizer, dim, channel_dim=1)
+        conv_input = REAL if input_binarizer == REAL else "none"
         self.convs = nn.ModuleList(
             BinaryConv2d(
-                dim, dim, 3, dilation=d, groups=groups, bias=True, weight_mode=weight_mode, input_binarizer="none"
+                dim, dim, 3, dilation=d, groups=groups, bias=True, weight_mode=weight_mode, input_binarizer=conv_input
             )
             for d in self.dilations
         )
@@ -291,8 +293,10 @@ class BHViT(PyramidBackbone):
         dims, depths, heads, mlp_dims: per stage (paper: [64,128,256,512], [3,4,8,4], [1,1,4,8],
         [512,1024,1024,2048]; tiny depths [2,2,6,2]); windows: per-stage (wh, ww), used by attention stages;
         conv_stages: number of leading MSGDC stages (2); shift_kernels: rolling-mean sizes ((3, 5); () disables);
-        attn_quant: "2bit" (BHViT) | "1bit" | "none"; weight_mode: "centred" (BHViT) | "ste" | "eq2";
-        input_binarizer, qkv_binarizer: "rsign" (BHViT code) | "eq1" (BiLoc Eq. 1); norm: "bn" | "ln";
+        attn_quant: "2bit" (BHViT) | "1bit" | "none"; weight_mode: "centred" (BHViT) | "ste" | "eq2" | "real";
+        input_binarizer, qkv_binarizer: "rsign" (BHViT code) | "eq1" (BiLoc Eq. 1) | "real"; norm: "bn" | "ln";
+        (``weight_mode``, ``input_binarizer``, ``qkv_binarizer`` "real" and ``attn_quant`` "none" give the
+        full-precision twin, preset ``bhvit-fp``: the same network with every binary site real);
         real_merging: real patch merging (``--some-fp``, default) or binary; layerscale_init: 0.1; dropout.
     Attribute ``feature_dim`` = dims[-1].
     """

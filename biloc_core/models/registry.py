@@ -2,7 +2,9 @@
 
 Paper scale (BiLoc Table 1): ``diffloc`` (real DiffLoc: ConvStem + ViT-S + real denoiser), ``reactnet``,
 ``binaryvit``, ``bhvit`` and ``biloc`` (the 1-bit students, each with the same fully binary decoder). ``biloc`` is
-the ``bhvit`` architecture: BiLoc is a training recipe (the auxiliary objective), not another network.
+the ``bhvit`` architecture: BiLoc is a training recipe (the auxiliary objective), not another network. ``bhvit-fp`` is
+not in the paper: BHViT's full-precision twin (every binary site real, the real decoder), a teacher whose gap to
+the BHViT student is the binarization alone.
 
 CPU scale (``<name>-t``): every paper-scale preset scaled by the SAME factors, so that relative costs stay as in
 Table 1: every width (channels, token dims, MLP / FFN widths, the decoder's d_model, head and time-embedding
@@ -171,6 +173,18 @@ _BHVIT = BackboneConfig(
     "bhvit",
     {"dims": [64, 128, 256, 512], "depths": [3, 4, 8, 4], "heads": [1, 1, 4, 8], "mlp_dims": [512, 1024, 1024, 2048]},
 )
+#: BHViT's full-precision twin: the same network with every binary site real (weights, layer inputs, Q / K / V,
+#: attention probabilities), for a teacher that differs from the BHViT / BiLoc students by the bits alone.
+_BHVIT_FP = BackboneConfig(
+    "bhvit",
+    {
+        **_BHVIT.kwargs,
+        "weight_mode": "real",
+        "input_binarizer": "real",
+        "qkv_binarizer": "real",
+        "attn_quant": "none",
+    },
+)
 _REAL_DECODER = DecoderConfig()
 _BINARY_DECODER = DecoderConfig(binary=True)
 
@@ -180,6 +194,7 @@ PAPER_PRESETS: dict[str, ModelConfig] = {
     "binaryvit": ModelConfig("binaryvit", _BINARYVIT, _BINARY_DECODER),
     "bhvit": ModelConfig("bhvit", _BHVIT, _BINARY_DECODER),
     "biloc": ModelConfig("biloc", _BHVIT, _BINARY_DECODER),
+    "bhvit-fp": ModelConfig("bhvit-fp", _BHVIT_FP, _REAL_DECODER),
 }
 
 
