@@ -5,7 +5,11 @@ reports K = 1 (one DDIM sample from one x_T); the K-hypothesis mean (mean transl
 a second row. Tables give the MEAN per test sequence and the average over sequences, plus medians.
 
 Seen / novel: a test frame is "seen" when some training frame lies within ``seen_radius_m`` (3D) with a heading
-(yaw) difference of at most ``seen_heading_deg``; otherwise "novel".
+(yaw) difference of at most ``seen_heading_deg``; otherwise "novel". A seen frame's passes: how many training
+sequences (bags) have such a frame (:func:`training_passes`); the report adds the model's and retrieval's rows
+"passed by n training sequence(s)" for every n that occurs (a row's average is over the sequences that have such
+frames). Learned models and retrieval differ most there: one pass of a place is enough for retrieval, seldom for a
+model.
 
 Calibration with K > 1: the hypotheses' sample covariance Sigma (translation in m^2, rotation as rotation vectors
 about the hypothesis mean in rad^2, + a 1e-9 ridge) against the error e of the mean: NEES = e^T Sigma^-1 e
@@ -54,7 +58,8 @@ class Predictions:
         name: sequence (bag) name. frame: (N,) frame index in the sequence's cache; stamp_ns: (N,) int64.
         t_gt, q_gt: (N, 3), (N, 4) ground truth. t_hyp, q_hyp: (N, K, 3), (N, K, 4) hypotheses; hypothesis 0 is the
         K = 1 answer. Baselines (optional): t_meanpose/q_meanpose and t_retrieval/q_retrieval (N, 3)/(N, 4).
-        seen: (N,) bool or None.
+        seen: (N,) bool or None. passes: (N,) int or None: how many training sequences passed the frame's place
+            (:func:`training_passes`; ``seen == passes > 0``).
     """
 
     name: str
@@ -66,6 +71,7 @@ class Predictions:
     q_hyp: np.ndarray
     extra: dict[str, np.ndarray] = field(default_factory=dict)
     seen: np.ndarray | None = None
+    passes: np.ndarray | None = None
 
     @property
     def t_pred(self) -> np.ndarray:
@@ -90,6 +96,8 @@ class Predictions:
         }
         if self.seen is not None:
             arrays["seen"] = self.seen
+        if self.passes is not None:
+            arrays["passes"] = self.passes
         for k, v in self.extra.items():
             arrays[f"extra_{k}"] = v
         np.savez_compressed(path, name=np.array(self.name), **arrays)
@@ -108,6 +116,7 @@ class Predictions:
                 q_hyp=z["q_hyp"],
                 extra=extra,
                 seen=z["seen"] if "seen" in z.files else None,
+                passes=z["passes"] if "passes" in z.files else None,
             )
 
     def save_csv(self, path: str | os.PathLike) -> None:
@@ -118,6 +127,8 @@ class Predictions:
         cols += ["tx_hat", "ty_hat", "tz_hat", "qw_hat", "qx_hat", "qy_hat", "qz_hat", "err_t_m", "err_r_deg"]
         if self.seen is not None:
             cols.append("seen")
+        if self.passes is not None:
+            cols.append("passes")
         with open(path, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
             w.writerow(cols)
@@ -128,6 +139,8 @@ class Predictions:
                 row += [f"{t_err[i]:.6f}", f"{r_err[i]:.6f}"]
                 if self.seen is not None:
                     row.append(int(self.seen[i]))
+                if self.passes is not None:
+                    row.append(int(self.passes[i]))
                 w.writerow(row)
 
 
@@ -196,6 +209,27 @@ def seen_mask(
         same_heading = np.cos(yaw[s : s + chunk, None] - yaw_train[None, :]) >= cos_lim - 1e-12
         out[s : s + chunk] = np.any(close & same_heading, axis=1)
     return out
+
+
+def training_passes(
+    t: np.ndarray,
+    q: np.ndarray,
+    train: Sequence[tuple[np.ndarray, np.ndarray]],
+    radius_m: float = 5.0,
+    heading_deg: float = 30.0,
+) -> np.ndarray:
+    """(N,) int: for each pose, how many training sequences ``train`` (a list of (t (M, 3), q (M, 4)) per
+    sequence) have a pose within the :func:`seen_mask` rule. 0 = novel; a place every sequence passed scores
+    ``len(train)``."""
+    out = np.zeros(np.asarray(t).shape[0], np.int64)
+    for t_seq, q_seq in train:
+        out += seen_mask(t, q, t_seq, q_seq, radius_m, heading_deg)
+    return out
+
+
+def passes_label(n: int) -> str:
+    """The report row suffix of frames ``n`` training sequences passed."""
+    return f"passed by {n} training sequence{'s' if n != 1 else ''}"
 
 
 def mean_pose(t_train: np.ndarray, q_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -390,6 +424,14 @@ def report(preds: Sequence[Predictions]) -> dict[str, dict]:
         if p.seen is not None:
             rows["model (K=1), seen"][p.name] = summarize(te[p.seen], re[p.seen])
             rows["model (K=1), novel"][p.name] = summarize(te[~p.seen], re[~p.seen])
+        if p.passes is not None:  # the seen frames by how many training sequences passed them
+            for n in np.unique(p.passes[p.passes > 0]):
+                sel = p.passes == n
+                rows.setdefault(f"model (K=1), {passes_label(int(n))}", {})[p.name] = summarize(te[sel], re[sel])
+                if "t_retrieval" in p.extra:
+                    rows.setdefault(f"Scan Context retrieval, {passes_label(int(n))}", {})[p.name] = summarize(
+                        rte[sel], rre[sel]
+                    )
     return {name: table(per) for name, per in rows.items() if per}
 
 
@@ -478,11 +520,13 @@ def evaluate_model(
     sc_cfg = ScanContextConfig()
     index = None
     t_tr = q_tr = None
+    per_seq: list[tuple[np.ndarray, np.ndarray]] = []
     if train_bags:
         say(f"caching {len(train_bags)} training bag(s) for baselines")
         build_cache(list(train_bags), cdir, settings)
         tcache = FrameCache.open(cdir, list(train_bags), settings)
         t_tr, q_tr = frame_poses(tcache, frame)
+        per_seq = [(t_tr[a:b], q_tr[a:b]) for a, b in zip(tcache.offsets[:-1], tcache.offsets[1:], strict=True)]
         say(f"Scan Context over {len(tcache)} training frames")
         descs = np.stack([_sc_of(tcache.image(i), proj, sc_cfg) for i in range(len(tcache))])
         index = ScanContextIndex(descs, t_tr, q_tr, sc_cfg)
@@ -531,7 +575,8 @@ def evaluate_model(
             p.extra["t_retrieval"] = np.stack([e[0] for e in est])
             p.extra["q_retrieval"] = np.stack([e[1] for e in est])
             p.extra["retrieval_distance"] = np.array([e[3] for e in est])
-            p.seen = seen_mask(p.t_gt, p.q_gt, t_tr, q_tr, seen_radius_m, seen_heading_deg)
+            p.passes = training_passes(p.t_gt, p.q_gt, per_seq, seen_radius_m, seen_heading_deg)
+            p.seen = p.passes > 0
         p.save_npz(os.path.join(out, "predictions", f"{part.name}.npz"))
         p.save_csv(os.path.join(out, "predictions", f"{part.name}.csv"))
         preds.append(p)

@@ -69,10 +69,11 @@ class Profile:
 #: std at 0.19 against 0.036). The students keep the paper's losses (pose_head_weight 0, the recipe's default).
 TEACHER_OVERRIDES: tuple[str, ...] = ("train.pose_head_weight=1.0",)
 
-#: The full-precision BHViT teacher's recipe additions (docs/training.md, "The teacher"): the BHViT students' own
-#: network with every binary site real, trained with their losses (no pose head: on standard's validation drive the
-#: pose head made the twin worse, 35.9 against 33.3 m). The from-scratch DiffLoc-t teacher localised the places the
-#: training drives passed worse than the binary BHViT student, so it could not show what binarization costs.
+#: The full-precision BHViT teacher's recipe additions (docs/training.md, the full-precision twin): the BHViT
+#: students' own network with every binary site real, trained with their losses (no pose head: on standard's
+#: validation drive the pose head made the twin worse, 35.9 against 33.3 m). The from-scratch DiffLoc-t teacher
+#: localised the places the training drives passed worse than the binary BHViT student, so it could not show what
+#: binarization costs.
 FP_TEACHER: tuple[str, ...] = ("model.preset=bhvit-fp-t", "model.overrides={}")
 
 #: The run that trains the full-precision teacher (profiles with ``fp_teacher``).

@@ -43,10 +43,11 @@ METHOD_PRESETS: dict[str, str] = {
 TEACHER_METHODS = ("teacher", "bhvit_fp")
 
 #: How augmented labels differ from DiffLoc's, where a run augments (``augmentation_deviation``).
-CORRECTED_LABELS = (
-    "Corrected augmentation labels (`augment.label_mode: consistent`: label R_gt R_aug^T with the translation moved) "
-    "instead of DiffLoc's R_aug R_gt with the translation unchanged."
+_LABELS = (
+    "augmentation labels (`augment.label_mode: consistent`: label R_gt R_aug^T with the translation moved) "
+    "instead of DiffLoc's R_aug R_gt with the translation unchanged"
 )
+CORRECTED_LABELS = f"Corrected {_LABELS}."
 
 DEVIATIONS = (
     "No DINOv2 weights: the teacher's ViT is trained from scratch, not initialised from DINOv2; as a stand-in "
@@ -514,7 +515,7 @@ def teacher_deviation(plan: dict) -> str:
         f"Teacher: BiLoc distils from `{run}`, BHViT's full-precision twin (preset `bhvit-fp-t`: the student's "
         "network with every binary site real), not from DiffLoc, and the pilot measures the binarization cost against "
         "it. The from-scratch DiffLoc-t (`teacher`, kept as a baseline row) localised the places the training drives "
-        'passed worse than the binary BHViT student (docs/training.md, "The teacher").'
+        "passed worse than the binary BHViT student (docs/training.md, the full-precision twin)."
     )
 
 
@@ -529,13 +530,10 @@ def augmentation_deviation(exp: Path, runs: Sequence[dict]) -> str:
     if off and not on:
         return (
             "No augmentation: every run trained with `augment.enabled` false, without DiffLoc's random rotations and "
-            "translations of the cloud (where it is enabled, "
-            + CORRECTED_LABELS[0].lower()
-            + CORRECTED_LABELS[1:-1]
-            + ")."
+            f"translations of the cloud (where it is enabled, corrected {_LABELS})."
         )
     if on and off:
-        return CORRECTED_LABELS[:-1] + f"; augmented runs: {', '.join(on)}; the others trained without augmentation."
+        return f"Corrected {_LABELS}; augmented runs: {', '.join(on)}; the others trained without augmentation."
     return CORRECTED_LABELS
 
 

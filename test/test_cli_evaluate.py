@@ -61,6 +61,10 @@ def test_evaluate_cli_writes_tables_plots_and_predictions(tmp_path, capsys) -> N
     # seen / novel: test_a overlaps the training drive, 'far' starts 60 m further on
     far = Predictions.load_npz(out / "predictions" / "far.npz")
     assert p.seen.mean() > 0.8 and far.seen.mean() < p.seen.mean()
+    # one training drive: every seen frame was passed by one sequence, and the rows say so
+    np.testing.assert_array_equal(p.passes, p.seen.astype(int))
+    one = res["rows"]["model (K=1), passed by 1 training sequence"]["sequences"]["test_a"]
+    assert one["n"] == int(p.seen.sum()) and abs(one["mean_t_m"] - te[p.seen].mean()) < 1e-9
     calib = json.loads((out / "calibration.json").read_text())
     assert calib["test_a"]["k"] == 3 and calib["test_a"]["mean_nees_t"] > 0
     assert (out / "plots" / "trajectory_test_a.png").stat().st_size > 1000

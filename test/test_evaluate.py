@@ -15,12 +15,14 @@ from biloc_core.evaluate import (
     Predictions,
     calibration,
     markdown_table,
+    passes_label,
     quat_mean,
     report,
     seen_mask,
     shuffled_windows,
     summarize,
     table,
+    training_passes,
 )
 from biloc_core.geometry import quat_from_euler, quat_mul
 
@@ -139,6 +141,32 @@ def test_predictions_round_trip_and_report(tmp_path) -> None:
         {"mean_t_m": 0.5, "mean_r_deg": 0.0, "median_t_m": 0.5, "median_r_deg": 0.0, "n": 3}, abs=1e-4
     )
     assert got["Scan Context retrieval, novel"]["average"]["mean_t_m"] == pytest.approx(40.0)
+    # by training passes: frames 0 and 2 passed by one sequence, frame 3 by two; rows only for the counts present
+    p.passes = np.array([1, 0, 1, 2, 0])
+    p.save_npz(tmp_path / "p.npz")
+    p.save_csv(tmp_path / "p.csv")
+    np.testing.assert_array_equal(Predictions.load_npz(tmp_path / "p.npz").passes, p.passes)
+    assert (tmp_path / "p.csv").read_text().splitlines()[0].endswith(",seen,passes")
+    got = report([p])
+    one, two = got["model (K=1), passed by 1 training sequence"], got["model (K=1), passed by 2 training sequences"]
+    assert one["sequences"]["drive_a"]["n"] == 2 and two["sequences"]["drive_a"]["n"] == 1
+    assert one["average"]["mean_t_m"] == pytest.approx(err[[0, 2]].mean())
+    assert two["average"]["mean_t_m"] == pytest.approx(err[3])
+    assert got["Scan Context retrieval, passed by 2 training sequences"]["average"]["mean_t_m"] == pytest.approx(0.5)
+    assert not any("passed by 0" in r or "passed by 3" in r for r in got)
+
+
+def test_training_passes_counts_sequences_not_frames() -> None:
+    """A place two frames of ONE sequence passed counts once; each sequence with a frame in the seen rule counts."""
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (3, 1))
+    t = np.array([[0.0, 0, 0], [50.0, 0, 0], [100.0, 0, 0]])
+    seq_a = (np.array([[1.0, 0, 0], [2.0, 0, 0], [51.0, 0, 0]]), np.tile([1.0, 0, 0, 0], (3, 1)))
+    seq_b = (np.array([[0.5, 0, 0], [80.0, 0, 0]]), np.tile([1.0, 0, 0, 0], (2, 1)))
+    back = quat_from_euler(np.zeros(1), np.zeros(1), np.array([math.pi]))  # driven the other way
+    seq_c = (np.array([[0.0, 0, 0]]), back)
+    np.testing.assert_array_equal(training_passes(t, q, [seq_a, seq_b, seq_c]), [2, 1, 0])
+    np.testing.assert_array_equal(training_passes(t, q, []), [0, 0, 0])
+    assert passes_label(1) == "passed by 1 training sequence" and passes_label(3) == "passed by 3 training sequences"
 
 
 @pytest.mark.parametrize("n", [2, 3, 10, 101])
