@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -134,7 +132,7 @@ def build_augmented_copies(
         the :class:`~biloc_core.data.cache.CachedBag` parts, copy-major (copy 0 of every bag, then copy 1, ...).
     """
     from biloc_core.bags.reader import default_cloud_topic, iter_clouds, open_bag
-    from biloc_core.data.cache import SHARD, bag_key
+    from biloc_core.data.cache import SHARD, bag_key, partial_dir, publish_dir
     from biloc_core.projection import project
 
     if label_mode not in LABEL_MODES:
@@ -150,10 +148,7 @@ def build_augmented_copies(
         for bag, part in zip(bags, plain.bags, strict=True):
             d = root / f"{bag_key(Path(bag), settings)}-aug{copy}-{aug_id}"
             if not (d / "meta.json").exists():
-                tmp = d.with_name(d.name + ".partial")
-                if tmp.exists():
-                    shutil.rmtree(tmp)
-                tmp.mkdir(parents=True)
+                tmp = partial_dir(d)
                 ext_t = np.asarray(part.meta["extrinsic"]["t"], np.float64)
                 ext_q = np.asarray(part.meta["extrinsic"]["q"], np.float64)
                 wanted = {int(s): i for i, s in enumerate(part.stamps_ns)}
@@ -196,9 +191,7 @@ def build_augmented_copies(
                     "m2": ((t_out - t_out.mean(0)) ** 2).sum(0).tolist(),
                 }
                 (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-                if d.exists():
-                    shutil.rmtree(d)
-                os.replace(tmp, d)
+                publish_dir(tmp, d)
             meta = json.loads((d / "meta.json").read_text())
             out.append(
                 CachedBag(d.name, d, meta, np.load(d / "stamps_ns.npy"), np.load(d / "t.npy"), np.load(d / "q.npy"))

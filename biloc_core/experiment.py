@@ -79,7 +79,7 @@ FP_TEACHER: tuple[str, ...] = ("model.preset=bhvit-fp-t", "model.overrides={}")
 #: The run that trains the full-precision teacher (profiles with ``fp_teacher``).
 FP_TEACHER_RUN = "bhvit_fp"
 
-#: Method of the plan's fixed-name runs (the others are named after their method).
+#: Method of each teacher run (the students' runs are named after their method and seed).
 RUN_METHODS: dict[str, str] = {"teacher": "teacher", FP_TEACHER_RUN: "bhvit_fp"}
 
 #: Budget per preset (docs/training.md, "Running the comparison"). standard: 16 epochs of ~106 steps of 8 for every
@@ -254,8 +254,8 @@ def build_plan(
     steps = [Step("data", "data", group="pilot")]
     pilot_tests = []
     distill_o = [*teacher_stage, *FP_TEACHER, *extra] if prof.fp_teacher else teacher_o
-    for run, o in ((distill, distill_o), ("bhvit_s0", student("bhvit", 0))):
-        tr, te = _run_steps(run, RUN_METHODS.get(run, "bhvit"), 0, o, ["data"], "pilot")
+    for run, method, o in ((distill, RUN_METHODS[distill], distill_o), ("bhvit_s0", "bhvit", student("bhvit", 0))):
+        tr, te = _run_steps(run, method, 0, o, ["data"], "pilot")
         steps += [tr, _validation_step(tr)]
         pilot_tests.append(te)
     steps.append(

@@ -281,7 +281,7 @@ def teacher_features(
                 idx = range(s, min(s + batch_size, len(part)))
                 imgs = torch.from_numpy(np.stack([part.image(i)[0] for i in idx])).to(device)
                 feats.append(model.encode(imgs).float().cpu().numpy())
-            tmp = part.path / f"teacher-{ident}.tmp.npy"
+            tmp = part.path / f"teacher-{ident}.tmp-{os.getpid()}.npy"  # per process: runs may share a cache
             np.save(tmp, np.concatenate(feats).astype(np.float32))
             os.replace(tmp, f)
         parts.append(np.load(f))

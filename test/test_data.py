@@ -1,6 +1,10 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +13,7 @@ import torch
 
 from biloc_core.bags.writer import BagWriter
 from biloc_core.data import CacheSettings, FrameCache, WindowDataset, build_cache, window_indices, window_offsets
-from biloc_core.data.cache import bag_key
+from biloc_core.data.cache import bag_key, partial_dir, publish_dir
 from biloc_core.errors import CacheError, PoseError
 from biloc_core.geometry import quat_from_euler
 
@@ -113,17 +117,58 @@ def test_cached_bags_are_skipped_and_interrupted_runs_resume(tmp_path: Path) -> 
         write_drive(b, n_clouds=6)
     root = tmp_path / "cache"
     first = build_cache(bags[:1], root)
-    # an interrupted build of bag b leaves a partial directory without meta.json
-    partial = root / (bag_key(bags[1], CacheSettings()) + ".partial")
-    partial.mkdir()
-    (partial / "images-000000.npy").write_bytes(b"garbage")
+    # an interrupted build of bag b leaves a partial directory without meta.json (old name, or a dead process's)
+    key = bag_key(bags[1], CacheSettings())
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    partials = [root / f"{key}.partial", root / f"{key}.partial-{int(dead.stdout)}"]
+    for partial in partials:
+        partial.mkdir()
+        (partial / "images-000000.npy").write_bytes(b"garbage")
     second = build_cache(bags, root)
     assert second.skipped == first.built and len(second.built) == 1
-    assert not partial.exists()
+    assert not any(p.exists() for p in partials)
     assert len(FrameCache.open(root, bags)) == 12
     # other settings -> another key, rebuilt
     third = build_cache(bags[:1], root, CacheSettings(image_dtype="float32"))
     assert len(third.built) == 1
+
+
+def test_processes_building_one_cache_at_once_both_succeed(tmp_path: Path) -> None:
+    """Two trainings sharing a cache used to write into one ``.partial`` directory, and the slower crashed when
+    the faster renamed it away. Each process now writes its own directory; the first to finish publishes."""
+    bags = [tmp_path / "a", tmp_path / "b"]
+    for b in bags:
+        write_drive(b, n_clouds=30)
+    root = tmp_path / "cache"
+    with ProcessPoolExecutor(2) as pool:
+        reports = list(pool.map(build_cache, [bags] * 4, [root] * 4))
+    assert sum(len(r.built) for r in reports) >= 2  # every bag built at least once, none failed
+    assert sorted(p.name for p in root.iterdir()) == sorted(bag_key(b, CacheSettings()) for b in bags)
+    cache = FrameCache.open(root, bags)
+    assert len(cache) == 60
+    alone = tmp_path / "alone"
+    build_cache(bags, alone)
+    ref = FrameCache.open(alone, bags)
+    for i in (0, 29, 30, 59):
+        np.testing.assert_array_equal(cache.image(i)[0], ref.image(i)[0])
+
+
+def test_publishing_keeps_an_entry_another_process_finished(tmp_path: Path) -> None:
+    out = tmp_path / "entry"
+    mine, theirs = partial_dir(out), tmp_path / "theirs"
+    assert mine.name == f"entry.partial-{os.getpid()}"
+    theirs.mkdir()
+    (theirs / "meta.json").write_text("{}")
+    publish_dir(theirs, out)
+    (mine / "meta.json").write_text('{"late": true}')
+    publish_dir(mine, out)
+    assert (out / "meta.json").read_text() == "{}" and not mine.exists()
+    # an entry left without meta.json is incomplete and replaced
+    (out / "meta.json").unlink()
+    again = partial_dir(out)
+    (again / "meta.json").write_text('{"new": true}')
+    publish_dir(again, out)
+    assert json.loads((out / "meta.json").read_text()) == {"new": True}
 
 
 def test_missing_extrinsic_and_uncached_bags_are_errors(tmp_path: Path) -> None:

@@ -129,11 +129,48 @@ def _extrinsic(reader: Any, settings: CacheSettings, sensor_frame: str) -> tuple
         raise
 
 
-def _build_bag(bag: Path, out: Path, settings: CacheSettings, progress: Callable[[int], None] | None) -> dict[str, int]:
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def partial_dir(out: Path) -> Path:
+    """A fresh directory beside the cache entry ``out`` that only this process writes,
+    ``<out>.partial-<pid>``: two processes building the same entry at once (two trainings sharing a cache) never
+    write into, or rename away, each other's files. Leftovers of processes that are gone (an interrupted build)
+    are removed."""
+    for old in out.parent.glob(f"{out.name}.partial*"):
+        pid = old.name.rsplit("-", 1)[-1]
+        if old.name.endswith(".partial") or (pid.isdigit() and (int(pid) == os.getpid() or not _pid_alive(int(pid)))):
+            shutil.rmtree(old, ignore_errors=True)
+    tmp = out.with_name(f"{out.name}.partial-{os.getpid()}")
     tmp.mkdir(parents=True)
+    return tmp
+
+
+def publish_dir(tmp: Path, out: Path) -> None:
+    """Move the completed entry ``tmp`` (its ``meta.json`` written last) to ``out``. When another process
+    published ``out`` meanwhile, its entry is kept and ``tmp`` dropped: an entry's content is fixed by its key."""
+    if (out / "meta.json").exists():
+        shutil.rmtree(tmp, ignore_errors=True)
+        return
+    if out.exists():  # an entry without meta.json: incomplete
+        shutil.rmtree(out, ignore_errors=True)
+    try:
+        os.replace(tmp, out)
+    except OSError:
+        if not (out / "meta.json").exists():
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _build_bag(bag: Path, out: Path, settings: CacheSettings, progress: Callable[[int], None] | None) -> dict[str, int]:
+    tmp = partial_dir(out)
     dtype = np.dtype(settings.image_dtype)
     h, w = settings.projection.height, settings.projection.width
     counts = {
@@ -231,9 +268,7 @@ def _build_bag(bag: Path, out: Path, settings: CacheSettings, progress: Callable
         },
     }
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    publish_dir(tmp, out)
     return counts
 
 
