@@ -70,9 +70,8 @@ class SeqStats:
     n: int
 
 
-def sequence_stats(pred: object, which: str = "model") -> SeqStats | None:
-    """Mean errors of the K = 1 answer (``which`` "model"), a stored baseline ("meanpose", "retrieval") or the
-    feature-use control ("shuffled": the model decoding each window from another window's features)."""
+def _frame_errors(pred: object, which: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-frame (position (N,) m, orientation (N,) deg) errors of ``which`` poses; None where not stored."""
     from biloc_core.evaluate import errors
 
     if which == "model":
@@ -81,8 +80,47 @@ def sequence_stats(pred: object, which: str = "model") -> SeqStats | None:
         if f"t_{which}" not in pred.extra:
             return None
         t_hat, q_hat = pred.extra[f"t_{which}"], pred.extra[f"q_{which}"]
-    te, re = errors(t_hat, q_hat, pred.t_gt, pred.q_gt)
+    return errors(t_hat, q_hat, pred.t_gt, pred.q_gt)
+
+
+def sequence_stats(pred: object, which: str = "model") -> SeqStats | None:
+    """Mean errors of the K = 1 answer (``which`` "model"), a stored baseline ("meanpose", "retrieval") or the
+    feature-use control ("shuffled": the model decoding each window from another window's features)."""
+    err = _frame_errors(pred, which)
+    if err is None:
+        return None
+    te, re = err
     return SeqStats(float(np.mean(te)), float(np.mean(re)), int(te.size))
+
+
+def passes_column(passes: int, frames: int) -> str:
+    """Column name of the frames that ``passes`` training sequences passed (0: novel)."""
+    what = "novel" if passes == 0 else f"{passes} pass" + ("es" if passes > 1 else "")
+    return f"{what} ({frames} frames)"
+
+
+def errors_by_passes(preds: dict[str, object], which: str = "model") -> dict[str, SeqStats] | None:
+    """Mean errors over the frames of all sequences pooled by their passes (``Predictions.passes``: how many
+    training sequences passed the frame's place, 0 = novel), keyed by :func:`passes_column` in order of passes.
+    None when a sequence's predictions predate the field or lack the ``which`` poses."""
+    te_all, re_all, passes = [], [], []
+    for pred in preds.values():
+        err = _frame_errors(pred, which)
+        if err is None or pred.passes is None:
+            return None
+        te_all.append(err[0])
+        re_all.append(err[1])
+        passes.append(np.asarray(pred.passes))
+    if not passes:
+        return None
+    te, re, n = np.concatenate(te_all), np.concatenate(re_all), np.concatenate(passes)
+    out = {}
+    for k in np.unique(n):
+        sel = n == k
+        out[passes_column(int(k), int(sel.sum()))] = SeqStats(
+            float(te[sel].mean()), float(re[sel].mean()), int(sel.sum())
+        )
+    return out
 
 
 def load_run(eval_dir: Path) -> dict[str, object]:
@@ -132,8 +170,8 @@ def accuracy_table(runs: dict[str, list[dict[str, SeqStats]]], sequences: list[s
     return out
 
 
-def markdown_accuracy(tab: dict, sequences: list[str], digits: int = 2) -> str:
-    cols = [*sequences, "average"]
+def markdown_accuracy(tab: dict, sequences: list[str], digits: int = 2, average: bool = True) -> str:
+    cols = [*sequences, "average"] if average else list(sequences)
     lines = ["| Method | seeds | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 2)]
     for method, row in tab.items():
         n = row.get("average", {}).get("seeds") or max((c["seeds"] for c in row.values()), default=0)
@@ -254,6 +292,8 @@ def build_results(
     ablation: list[tuple[str, float, float, dict[str, SeqStats]]] = []
     baselines: dict[str, list[dict[str, SeqStats]]] = {}
     controls: dict[str, list[dict[str, SeqStats]]] = {}
+    by_passes: dict[str, list[dict[str, SeqStats]]] = {}
+    base_passes: dict[str, dict[str, SeqStats] | None] = {}
     plots: list[tuple[str, str, Path]] = []
     missing: list[str] = []
     sequences: set[str] = set()
@@ -274,11 +314,15 @@ def build_results(
             shuffled = {n: sequence_stats(p, "shuffled") for n, p in preds.items()}
             if all(v is not None for v in shuffled.values()):
                 controls.setdefault(f"{label}, shuffled features", []).append(shuffled)
+            passed = errors_by_passes(preds)
+            if passed is not None:
+                by_passes.setdefault(label, []).append(passed)
         if s["run"] == "teacher" or not baselines:  # the teacher's (any run's until the teacher's is found)
             for which, label in (("meanpose", "mean training pose"), ("retrieval", "Scan Context retrieval")):
                 b = {n: sequence_stats(p, which) for n, p in preds.items()}
                 if all(v is not None for v in b.values()):
                     baselines[label] = [b]
+                    base_passes[label] = errors_by_passes(preds, which)
         for n in preds:
             png = exp / "eval" / "test" / s["run"] / "plots" / f"trajectory_{n}.png"
             if png.exists():
@@ -287,6 +331,12 @@ def build_results(
     acc = accuracy_table(by_method, seqs, digits)
     base = accuracy_table(baselines, seqs, digits)
     ctrl = accuracy_table(controls, seqs, digits)
+    by_passes.update({label: [b] for label, b in base_passes.items() if b is not None and by_passes})
+    pass_cols = list(dict.fromkeys(c for seeds in by_passes.values() for b in seeds for c in b))
+    passes_tab = {  # no average column: the bins are not sequences
+        m: {c: v for c, v in row.items() if c != "average"}
+        for m, row in accuracy_table(by_passes, pass_cols, digits).items()
+    }
     if ablation:
         centre = load_run(exp / "eval" / "test" / "biloc_s0")
         if centre:
@@ -328,6 +378,15 @@ def build_results(
         "the accuracy table; one that is not has only learned the pose prior.",
         "",
         markdown_accuracy(ctrl, seqs, digits) if ctrl else "No control poses stored in the predictions.\n",
+        "## By training passes",
+        "",
+        "The test frames of all drives pooled by how many training sequences passed each frame's place (a training "
+        "pose within the seen radius and heading of `biloc evaluate`; novel: none). Cells: mean errors over those "
+        "frames; over seeds: mean ± sample standard deviation. The baselines are those of the table above.",
+        "",
+        markdown_accuracy(passes_tab, pass_cols, digits, average=False)
+        if passes_tab
+        else "The predictions do not store passes (evaluated before `biloc evaluate` recorded them).\n",
         "## Cost (Table 1 protocol, biloc_core.complexity)",
         "",
         markdown_costs(costs) if costs else "Not measured (`biloc experiment results --no-costs`).\n",
@@ -373,6 +432,7 @@ def build_results(
         "accuracy": acc,
         "baselines": base,
         "controls": ctrl,
+        "by_passes": passes_tab,
         "ablation": abl_rows,
         "sequences": seqs,
         "missing": missing,

@@ -8,11 +8,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from test_deploy import STUDENTS, _briefly_trained, _info, _rel
+from test_deploy import STUDENTS, _briefly_trained, _info, _rel, _rounding_bound
 from test_deploy_trunk import _assert_exact_decisions_all_in_c, _calls, _decoder_variant
 
 from biloc_core import kernels as K
-from biloc_core.deploy import export_deploy, load_deploy, to_deploy
+from biloc_core.deploy import decision_flips, export_deploy, load_deploy, to_deploy
 from biloc_core.deploy.fused import _FusedLocalizer, _KernelBlocks, _KernelDecode
 from biloc_core.errors import ConfigError, KernelError
 from biloc_core.models.denoiser import PoseDenoiser
@@ -40,7 +40,8 @@ def test_whole_decode_is_one_c_call_equal_to_the_training_model(name: str) -> No
     assert calls == {"kernel_decode": 2}  # one C call per decode: no denoiser module, no per-step trunk call
     # one step (no chain of binary decisions): the real parts agree to float rounding
     assert _rel(one[2], one[0]) <= 1e-5 and _rel(one[1], one[0]) <= 1e-5
-    assert _rel(p_step, p_dec) <= 1e-3  # three steps: as close to the per-step runtime as that is to training
+    # three steps: as close to the per-step runtime as the training model is to itself under rounding
+    assert _rel(p_step, p_dec) <= _rounding_bound(lambda w: model.decode_window(w, 3, 3, x_init=x_init), window, 1e-3)
     assert not torch.equal(one[0], x_init.reshape(one[0].shape))  # x_init is not modified in place ...
     assert torch.equal(x_init, torch.randn(2, 3, 3, 6, generator=torch.Generator().manual_seed(2)))  # ... at all
 
@@ -54,7 +55,11 @@ def test_whole_decode_is_one_c_call_equal_to_the_training_model(name: str) -> No
         assert torch.equal(g_dec, dm.decode_window(window, steps=2, k=2, x_init=x_g))
         # decode() returns the newest frame
         assert torch.equal(dm.decode(window, steps=2, k=2, x_init=x_g), g_dec[:, :, -1])
-    assert _rel(p1_train, p1_dec) <= 1e-4 and _rel(g_train, g_dec) <= 1e-3
+    assert _rel(p1_train, p1_dec) <= _rounding_bound(
+        lambda w: model.decode_window(w, 3, 1, x_init=x1), window[:1], 1e-4
+    )
+    gen9 = lambda w: model.decode_window(w, 2, 2, generator=torch.Generator().manual_seed(9))  # noqa: E731
+    assert _rel(g_train, g_dec) <= _rounding_bound(gen9, window, 1e-3)
     # features that need gradients take the torch path of Localizer.decode_window (the C call has no backward)
     p_grad = dm.decode_window(window.clone().requires_grad_(), steps=1, k=3, x_init=x_init)
     assert p_grad.requires_grad and _rel(p_grad.detach(), one[0]) <= 1e-5
@@ -67,11 +72,18 @@ def test_whole_decode_is_one_c_call_equal_to_the_training_model(name: str) -> No
 
     image = torch.randn(2, 5, 32, 512, generator=torch.Generator().manual_seed(6))
 
-    def run(m: torch.nn.Module) -> None:
+    def run(m: torch.nn.Module, steps: int = 2) -> None:
         m.encode(image)
-        m.decode_window(window[:1], steps=2, k=2, x_init=x_init[:1, :2])
+        m.decode_window(window[:1], steps=steps, k=2, x_init=x_init[:1, :2])
 
-    _assert_exact_decisions_all_in_c(model, dm, per_step, run)  # the decode's taps, step after step
+    # the encode and the first step: every decision as in training, but for float rounding at a threshold
+    flips, total = decision_flips(model, dm, lambda m: run(m, steps=1))
+    assert total > 200_000 and flips / total <= 1e-5
+    # the decode's taps, step after step. The first step's x0 estimate divides by sqrt(alpha_bar_T) and so
+    # magnifies float rounding ~100 x into the second step's inputs (1e-6 -> 2e-4 relative on a Zen 4), where a
+    # value at 1e-5 of its scale from its threshold can flip and carry through the following layers (6 of
+    # 21,504 decisions there); a wrong step or misplaced tap would flip a large share
+    _assert_exact_decisions_all_in_c(model, dm, per_step, run, max_flip_rate=1e-3)
     assert not dm.kernel_decode.record_taps and dm.kernel_decode.taps == []
 
 
@@ -211,7 +223,8 @@ def test_x0_clip_and_feature_standardisation_carry_into_the_deploy_file(tmp_path
     with torch.inference_mode():
         one = [m.decode_window(window, steps=1, k=2, x_init=x_init) for m in (clipped, dm)]
         three = [m.decode_window(window, steps=3, k=2, x_init=x_init) for m in (clipped, dm, model)]
-    assert _rel(one[0], one[1]) <= 1e-5 and _rel(three[0], three[1]) <= 1e-3  # 3 steps: as test_whole_decode_...
+    bound = _rounding_bound(lambda w: clipped.decode_window(w, 3, 2, x_init=x_init), window, 1e-3)
+    assert _rel(one[0], one[1]) <= 1e-5 and _rel(three[0], three[1]) <= bound  # 3 steps: as test_whole_decode_...
     for out in (*one, three[0], three[1]):
         assert float(out[..., :3].abs().max()) <= 0.4 + 1e-6 and float(out[..., 3:].abs().max()) <= math.pi / 2 + 1e-6
     assert float(three[2][..., :3].abs().max()) > 0.4  # the unclipped model's estimate leaves those bounds

@@ -81,17 +81,21 @@ def test_trunk_equals_the_per_op_runtime_and_the_training_model(name: str) -> No
 
 
 def _assert_exact_decisions_all_in_c(
-    model: torch.nn.Module, dm: torch.nn.Module, other: torch.nn.Module, run: Callable[[torch.nn.Module], None]
+    model: torch.nn.Module,
+    dm: torch.nn.Module,
+    other: torch.nn.Module,
+    run: Callable[[torch.nn.Module], None],
+    max_flip_rate: float = 1e-5,
 ) -> None:
     """``run`` (at least 2 decode steps of K = 2 on a window) on the deploy model ``dm``: binarisation flip rate
-    <= 1e-5 against the training ``model`` over every decoder linear's inputs (the C calls' taps stand in for them),
-    every binary MAC in C and as many as ``complexity`` counts, and ``other`` (another deploy variant) executing the
-    same MACs."""
+    <= ``max_flip_rate`` against the training ``model`` over every decoder linear's inputs (the C calls' taps stand
+    in for them), every binary MAC in C and as many as ``complexity`` counts, and ``other`` (another deploy
+    variant) executing the same MACs."""
     flips, total = decision_flips(model, dm, run)
     n_layers, d = len(model.denoiser.layers), model.denoiser.input_proj.out_features
     ffn = model.denoiser.layers[0].mlp.fc1.out_features
     assert total > 2 * 2 * 3 * n_layers * (5 * d + ffn)  # the decoder: steps x K x tokens x (q, k, v, o, fc1, fc2)
-    assert flips / total <= 1e-5
+    assert flips / total <= max_flip_rate
     in_c, in_torch = binary_mac_share(dm, lambda: run(dm))
     with torch.no_grad(), count_macs(model) as counted:
         run(model)

@@ -357,7 +357,14 @@ def test_real_teacher_run_is_trained_evaluated_and_then_skipped(tmp_path, one_th
 # --- results builder ------------------------------------------------------------------------------------------------
 
 
-def write_predictions(path: Path, name: str, t_err: np.ndarray, yaw_err_deg: np.ndarray, baselines: bool) -> None:
+def write_predictions(
+    path: Path,
+    name: str,
+    t_err: np.ndarray,
+    yaw_err_deg: np.ndarray,
+    baselines: bool,
+    passes: np.ndarray | None = None,
+) -> None:
     """Predictions whose position errors are ``t_err`` (m, along x) and orientation errors ``yaw_err_deg``."""
     n = len(t_err)
     t_gt = np.column_stack([np.arange(n, dtype=np.float64), np.zeros(n), np.zeros(n)])
@@ -375,6 +382,8 @@ def write_predictions(path: Path, name: str, t_err: np.ndarray, yaw_err_deg: np.
             "q_shuffled": q_gt.copy(),
         }
     p = Predictions(name, np.arange(n), np.arange(n, dtype=np.int64), t_gt, q_gt, t_hat[:, None], q_hat[:, None], extra)
+    if passes is not None:
+        p.passes, p.seen = passes, passes > 0
     path.mkdir(parents=True, exist_ok=True)
     p.save_npz(path / f"{name}.npz")
 
@@ -453,12 +462,45 @@ def test_results_builder_recomputes_the_tables_from_predictions(tmp_path) -> Non
     assert f"{m:.2f} ± {s:.2f} m" in text
     assert "| bhvit-t | 0.050 | 0.0020 | 0.200 | 0.0010 | 3.01 / 0.17 |" in text
     assert "No pilot result" in text
+    assert res["by_passes"] == {} and "do not store passes" in text
     assert "## Feature-use control" in text and "25.00" in text
     assert "](../exp/eval/test/teacher/plots/trajectory_test_00.png)" in text
     assert "| biloc_l1_0.4_l2_0.05 | 0.4 | 0.05 |" in text
     assert "![ablation](RESULTS_ablation.png)" in text
     assert (tmp_path / "docs" / "RESULTS_ablation.png").read_bytes()[:4] == b"\x89PNG"
     assert "| bhvit_s0 | 3 | 6.00 (1) | 6.50 |" in text and "(RESULTS_validation_curves.png)" in text
+
+
+def test_results_pool_the_test_frames_by_training_passes(tmp_path) -> None:
+    exp = tmp_path / "exp"
+    exp.mkdir()
+    (exp / "plan.json").write_text(json.dumps(build_plan(exp, "tiny", seeds=2).to_dict()))
+    rng = np.random.default_rng(1)
+    passes = {"test_00": np.array([0, 1, 1, 2, 2, 2, 0, 1]), "test_01": np.array([2, 2, 0, 0, 1, 2])}
+    pooled: dict[str, list[float]] = {"0": [], "1": [], "2": []}
+    for run in ("teacher", "bhvit_s0", "bhvit_s1"):
+        errs = {}
+        for seq, n in passes.items():
+            errs[seq] = rng.uniform(0.5, 30.0, len(n))
+            write_predictions(
+                exp / "eval" / "test" / run / "predictions", seq, errs[seq], np.ones(len(n)), run == "teacher", n
+            )
+        if run != "teacher":
+            e, n = np.concatenate(list(errs.values())), np.concatenate(list(passes.values()))
+            for k in pooled:
+                pooled[k].append(float(e[n == int(k)].mean()))
+    res = build_results(exp, exp / "RESULTS.md", None)
+    tab = res["by_passes"]
+    cols = ["novel (4 frames)", "1 pass (4 frames)", "2 passes (6 frames)"]
+    assert list(tab["BHViT"]) == cols and "average" not in tab["BHViT"]
+    for col, k in zip(cols, ("0", "1", "2"), strict=True):
+        assert tab["BHViT"][col]["t_m"] == pytest.approx(np.mean(pooled[k]), abs=1e-6)
+        assert tab["BHViT"][col]["t_std"] == pytest.approx(np.std(pooled[k], ddof=1), abs=1e-6)
+        assert tab["BHViT"][col]["seeds"] == 2
+    assert tab["Scan Context retrieval"]["2 passes (6 frames)"]["t_m"] == pytest.approx(4.0)
+    assert tab["mean training pose"]["novel (4 frames)"]["t_m"] == pytest.approx(10.0)
+    text = (exp / "RESULTS.md").read_text()
+    assert "## By training passes" in text and "| Method | seeds | novel (4 frames) | 1 pass (4 frames) |" in text
 
 
 def test_results_state_a_failed_pilot(tmp_path) -> None:
