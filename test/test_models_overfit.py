@@ -231,7 +231,7 @@ def overfit(name: str, data: dict, recipe: Recipe | None = None, seed: int = 0) 
 
 
 #: Asserted mean position error (m) per architecture: the issue's 0.5 m for all (see the module docstring).
-BOUND_M = {"diffloc-t": 0.5, "reactnet-t": 0.5, "binaryvit-t": 0.5, "bhvit-t": 0.5}
+BOUND_M = {"diffloc-t": 0.5, "reactnet-t": 0.5, "binaryvit-t": 0.5, "bhvit-t": 0.5, "bhvit-fp-t": 0.5}
 
 
 #: biloc-t is the bhvit-t architecture (BiLoc is a training recipe): the same network, trained the same way here.
