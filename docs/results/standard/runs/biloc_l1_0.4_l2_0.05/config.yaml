@@ -42,7 +42,7 @@ train:
   pose_head_weight: 0.0
   bf16: false
   seed: 0
-  teacher: /work/experiments/standard/runs/teacher
+  teacher: /work/experiments/standard/runs/bhvit_fp
   device: cpu
   max_steps_per_epoch: 0
   log_every: 1
