@@ -50,8 +50,8 @@ _LABELS = (
 CORRECTED_LABELS = f"Corrected {_LABELS}."
 
 DEVIATIONS = (
-    "No DINOv2 weights: the teacher's ViT is trained from scratch, not initialised from DINOv2; as a stand-in "
-    "place signal the teacher (only) trains with a pose-regression head (`train.pose_head_weight` 1).",
+    "No DINOv2 weights: DiffLoc-t's ViT (the run `teacher`) is trained from scratch, not initialised from DINOv2; "
+    "as a stand-in place signal that run (only) trains with a pose-regression head (`train.pose_head_weight` 1).",
     "x0 prediction: every run's denoiser outputs the pose and is trained with DiffLoc's two L1 terms in pose space "
     "(`model.prediction: x0`), not DiffLoc's noise L1; DDIM derives the noise from it (docs/training.md).",
     "No static-object mask: sim-town has no semantic labels, so moving objects are not masked out of the range images.",
