@@ -293,7 +293,7 @@ def build_results(
     baselines: dict[str, list[dict[str, SeqStats]]] = {}
     controls: dict[str, list[dict[str, SeqStats]]] = {}
     by_passes: dict[str, list[dict[str, SeqStats]]] = {}
-    base_passes: dict[str, dict[str, SeqStats] | None] = {}
+    base_passes: dict[str, dict[str, SeqStats]] = {}
     plots: list[tuple[str, str, Path]] = []
     missing: list[str] = []
     sequences: set[str] = set()
@@ -322,7 +322,9 @@ def build_results(
                 b = {n: sequence_stats(p, which) for n, p in preds.items()}
                 if all(v is not None for v in b.values()):
                     baselines[label] = [b]
-                    base_passes[label] = errors_by_passes(preds, which)
+                    passed = errors_by_passes(preds, which)
+                    if passed is not None:
+                        base_passes[label] = passed
         for n in preds:
             png = exp / "eval" / "test" / s["run"] / "plots" / f"trajectory_{n}.png"
             if png.exists():
@@ -331,7 +333,8 @@ def build_results(
     acc = accuracy_table(by_method, seqs, digits)
     base = accuracy_table(baselines, seqs, digits)
     ctrl = accuracy_table(controls, seqs, digits)
-    by_passes.update({label: [b] for label, b in base_passes.items() if b is not None and by_passes})
+    if by_passes:  # the baselines' rows only beside the models'
+        by_passes.update({label: [b] for label, b in base_passes.items()})
     pass_cols = list(dict.fromkeys(c for seeds in by_passes.values() for b in seeds for c in b))
     passes_tab = {  # no average column: the bins are not sequences
         m: {c: v for c, v in row.items() if c != "average"}

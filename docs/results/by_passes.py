@@ -1,7 +1,7 @@
 """Mean position error by the number of training drives that passed each frame's place (sim-town `standard`).
 
 A frame's passes: how many of the four training drives have a recorded scan within 5 m and 30 deg heading of its
-ground-truth pose (``biloc_core.evaluate.seen_mask``, the seen / novel rule of ``biloc evaluate``, per drive). The
+ground-truth pose (``biloc_core.evaluate.training_passes``: the seen / novel rule of ``biloc evaluate``, per drive). The
 training poses come from the deterministic drive plans (world seed 0, drive seed 0; no ray casting, no bags), the
 frames and errors from the committed per-frame predictions of a results folder. For folders whose predictions
 predate ``Predictions.passes`` (docs/results/standard_diffloc_teacher); RESULTS.md builds the same table ("By
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from biloc_core.evaluate import seen_mask
+from biloc_core.evaluate import training_passes
 from biloc_core.geometry import quat_from_euler
 from biloc_core.sim.generate import plan_drives
 from biloc_core.sim.presets import get_sim_preset
@@ -41,7 +41,7 @@ BINS = (("0 (novel)", 0, 0), ("1", 1, 1), ("2", 2, 2), ("3-4", 3, 4))
 def passes_and_errors(pred: Path, refs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, ...]:
     """(passes (F,), model error (F,) m, Scan Context error (F,) m) of one stored predictions file."""
     d = np.load(pred)
-    k = sum(seen_mask(d["t_gt"], d["q_gt"], t_ref, q_ref).astype(int) for t_ref, q_ref in refs)
+    k = training_passes(d["t_gt"], d["q_gt"], refs)
     err = np.linalg.norm(d["t_hyp"][:, 0] - d["t_gt"], axis=1)
     sc = np.linalg.norm(d["extra_t_retrieval"] - d["t_gt"], axis=1)
     return k, err, sc
