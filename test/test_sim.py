@@ -12,12 +12,12 @@ import yaml
 
 from biloc_core.bags.poses import read_pose_track, read_static_transforms
 from biloc_core.bags.reader import iter_clouds, open_bag, topics
-from biloc_core.evaluate import seen_mask
+from biloc_core.evaluate import seen_mask, training_passes
 from biloc_core.geometry import quat_from_euler, quat_to_matrix
 from biloc_core.sensors import SENSORS, measure_ring_elevations
 from biloc_core.sim import materials as mats
 from biloc_core.sim.drives import Trajectory
-from biloc_core.sim.generate import EXTRINSIC_T, generate, plan_drives
+from biloc_core.sim.generate import EXTRINSIC_T, generate, operating_area, plan_drives
 from biloc_core.sim.meshes import MeshBuilder
 from biloc_core.sim.presets import SIM_PRESETS, get_sim_preset
 from biloc_core.sim.raycast import SceneCaster, intersect_boxes
@@ -364,6 +364,57 @@ def test_validation_drive_leaves_the_training_streets_for_its_novel_share(world)
     assert plans["train_03"].route.edges == repeat["train_03"].route.edges  # training drives are unchanged
 
 
+def _sweep_poses(plan) -> tuple[np.ndarray, np.ndarray]:
+    tr, s = plan.trajectory, plan.sweep_starts
+    xy = np.stack([np.interp(s, tr.t, tr.xy[:, 0]), np.interp(s, tr.t, tr.xy[:, 1]), np.zeros(s.size)], 1)
+    yaw = np.interp(s, tr.t, tr.yaw)
+    return xy, quat_from_euler(np.zeros_like(yaw), np.zeros_like(yaw), yaw)
+
+
+def test_demo_preset_drives_its_operating_area_and_holds_out_other_seeds(world):
+    """``demo``: 7 training drives over the operating area, the demo drive on the area's own route (short enough to
+    replay in a minute or two), held-out drives from other drive seeds, and most held-out frames passed >= 4 times."""
+    demo = get_sim_preset("demo")
+    plans = plan_drives(world, demo, 0)
+    names = [p.name for p in plans]
+    assert names == [f"train_{i:02d}" for i in range(7)] + ["val_00", "demo", "test_00", "test_01"]
+    by = {p.name: p for p in plans}
+    area = operating_area(world, demo)
+    assert area is not None and by["demo"].route.edges == area.edges and by["demo"].split == "test"
+    assert 150 <= by["demo"].sweep_starts.size <= 300 and demo.scan_period_s == pytest.approx(0.4)
+    # the same seeds give the same plans; another drive seed gives other drives over the same area
+    again = plan_drives(world, demo, 0)
+    for a, b in zip(plans, again, strict=True):
+        np.testing.assert_array_equal(a.trajectory.xy, b.trajectory.xy)
+        assert a.conditions == b.conditions
+    other = {p.name: p for p in plan_drives(world, demo, 5)}
+    assert other["demo"].route.edges == area.edges
+    assert other["train_00"].conditions != by["train_00"].conditions
+    # held-out drives: other conditions than every training drive (drive seeds 2, 3, 4 for drive seed 0)
+    train = [by[f"train_{i:02d}"] for i in range(7)]
+    train_conditions = {p.conditions.seed for p in train}
+    assert not train_conditions & {by[n].conditions.seed for n in ("demo", "test_00", "test_01", "val_00")}
+    assert by["demo"].trajectory.speed.tolist() != train[0].trajectory.speed.tolist()
+    refs = [_sweep_poses(p) for p in train]
+    for name, least in (("demo", 0.8), ("test_00", 0.8), ("test_01", 0.8)):
+        passes = training_passes(*_sweep_poses(by[name]), refs)
+        assert (passes >= 4).mean() > least, name
+        assert passes.max() == 7
+
+
+def test_demo_splits_record_the_area_and_the_held_out_seeds(tmp_path):
+    out = tmp_path / "demo"
+    generate(get_sim_preset("demo"), out, world_seed=0, drive_seed=0, drives=["demo"], max_scans=2)
+    splits = yaml.safe_load((out / "splits.yaml").read_text())
+    assert splits["preset"] == "demo" and splits["test"] == ["demo"] and splits["drives"]["demo"]["scans"] == 2
+    assert splits["test_drive_seeds"] == {"demo": 2}
+    assert splits["operating_area"]["area_seed"] == 1 and splits["operating_area"]["driven_by"] == "demo"
+    assert 380.0 < splits["operating_area"]["length_m"] < 480.0
+    with open_bag(out / "demo") as reader:
+        counts = {t.name: t.count for t in topics(reader)}
+    assert counts["/velodyne_points"] == 2 and counts["/tf_static"] == 1
+
+
 def test_world_has_the_district_features(world):
     names = {m.name: i for i, m in enumerate(mats.MATERIALS)}
     used = set(np.unique(world.materials).tolist()) | set(np.unique(world.ground.material).tolist())
@@ -384,7 +435,7 @@ def test_world_has_the_district_features(world):
 
 
 def test_presets_registry():
-    assert set(SIM_PRESETS) == {"tiny", "small", "standard"}
+    assert set(SIM_PRESETS) == {"tiny", "small", "standard", "demo"}
     std = get_sim_preset("standard")
     assert (std.n_train, std.n_test) == (4, 2) and std.n_validation >= 1 and std.firings_per_sweep == 2170
     assert std.validation_novel_fraction == 0.5 and get_sim_preset("small").validation_novel_fraction == 0.0

@@ -38,6 +38,7 @@ SPLITS_FILE = "splits.yaml"
 EXTRINSIC_T = (1.10, 0.0, 1.85)
 EXTRINSIC_RPY_DEG = (-0.4, 0.8, 1.2)
 _ROLE_TAG = {"train": 1, "test": 2, "validation": 3}
+_AREA_TAG = 4
 
 
 def extrinsic() -> tuple[np.ndarray, np.ndarray]:
@@ -70,20 +71,33 @@ class DrivePlan:
 def plan_drives(
     world: World, preset: SimPreset, drive_seed: int, validation_seed: int | None = None
 ) -> list[DrivePlan]:
-    """Plans of all drives of a preset (train, validation, test), deterministic in the seeds."""
+    """Plans of all drives of a preset (train, validation, test), deterministic in the seeds.
+
+    With an operating area (``preset.area_route_length_m`` > 0) every drive prefers the area's streets, and the
+    first test drive, ``demo``, drives the area's route itself (with its own speeds, lane, stops and conditions).
+    With ``preset.test_seed_offset`` > 0 test drive i comes from drive seed ``drive_seed + offset + i``.
+    """
     vseed = int(drive_seed) + 1 if validation_seed is None else int(validation_seed)
     roles = [("train", i, int(drive_seed)) for i in range(preset.n_train)]
     roles += [("validation", i, vseed) for i in range(preset.n_validation)]
-    roles += [("test", i, int(drive_seed)) for i in range(preset.n_test)]
+    roles += [
+        ("test", i, int(drive_seed) + preset.test_seed_offset + i if preset.test_seed_offset else int(drive_seed))
+        for i in range(preset.n_test)
+    ]
+    area = operating_area(world, preset)
     seen: set[tuple[int, bool]] = set()
     plans = []
     for chrono, (split, i, seed) in enumerate(roles):
         rng = np.random.default_rng([seed, _ROLE_TAG[split], i])
         length = preset.validation_route_length_m if split == "validation" else preset.route_length_m
         novel = preset.validation_novel_fraction if split == "validation" else 0.0
-        route = plan_route(world.roads, rng, (1.0 - novel) * length, seen or None, True)  # later drives repeat places
+        prefer = area.directed() if area is not None else seen
+        if area is not None and split == "test" and i == 0:
+            route = area  # the demo drive: the area's own route
+        else:
+            route = plan_route(world.roads, rng, (1.0 - novel) * length, prefer or None, True)  # repeat places
         if novel > 0.0:  # then leave the training streets for the rest of the route
-            route = plan_route(world.roads, rng, novel * length, seen or None, False, after=route)
+            route = plan_route(world.roads, rng, novel * length, prefer or None, False, after=route)
         if split == "train":
             seen |= route.directed()
         traj = drive_trajectory(world.roads, route, rng)
@@ -100,10 +114,21 @@ def plan_drives(
         k_last = int(np.floor((traj.duration - 0.5 - period - 1.0) / period))
         ks = np.arange(0, max(k_last, 0) + 1, preset.sweep_stride)
         name = {"train": "train", "validation": "val", "test": "test"}[split] + f"_{i:02d}"
+        if area is not None and split == "test":
+            name = "demo" if i == 0 else f"test_{i - 1:02d}"
         plans.append(
             DrivePlan(name, split, chrono, route, traj, cond, vehicles, 1.0 + ks * period, EPOCH_NS + chrono * DAY_NS)
         )
     return plans
+
+
+def operating_area(world: World, preset: SimPreset) -> Route | None:
+    """The operating area's route (``preset.area_route_length_m`` of streets from a random junction, drawn from
+    ``preset.area_seed``: the same area for every drive seed), or None for presets without one."""
+    if preset.area_route_length_m <= 0.0:
+        return None
+    rng = np.random.default_rng([int(preset.area_seed), _AREA_TAG])
+    return plan_route(world.roads, rng, preset.area_route_length_m, None, True)
 
 
 @dataclass
@@ -283,6 +308,10 @@ def write_splits(
             "extrinsic_xyz_m": list(EXTRINSIC_T),
             "extrinsic_rpy_deg": list(EXTRINSIC_RPY_DEG),
         },
+        "test_drive_seeds": {
+            p.name: summary.drive_seed + preset.test_seed_offset + i if preset.test_seed_offset else summary.drive_seed
+            for i, p in enumerate(q for q in plans if q.split == "test")
+        },
         "train": [p.name for p in plans if p.split == "train"],
         "validation": [p.name for p in plans if p.split == "validation"],
         "test": [p.name for p in plans if p.split == "test"],
@@ -302,4 +331,12 @@ def write_splits(
             if p.name in by_name
         },
     }
+    area = operating_area(world, preset)
+    if area is not None:
+        doc["operating_area"] = {
+            "area_seed": preset.area_seed,
+            "streets": len(area.edges),
+            "length_m": round(float(sum(world.roads.edge_length(e) for e in area.edges)), 1),
+            "driven_by": "demo",
+        }
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
