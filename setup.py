@@ -39,12 +39,17 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["biloc_core", "biloc_core.*", "biloc_ros", "biloc_ros.*"]),
-    package_data={"biloc_core": ["py.typed"], "biloc_core.kernels": ["csrc/*.c", "csrc/*.h", "csrc/Makefile"]},
+    package_data={
+        "biloc_core": ["py.typed"],
+        "biloc_core.kernels": ["csrc/*.c", "csrc/*.h", "csrc/Makefile"],
+        "biloc_core.default_model": ["*.safetensors"],  # the shipped default model (docs/demo-model.md)
+    },
     ext_modules=[BITKERNELS, PROJECTION, ATTNQUANT],
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/models", sorted(glob("biloc_core/default_model/*.safetensors"))),
     ],
     python_requires=">=3.10",
     zip_safe=False,

@@ -31,7 +31,7 @@ model:
   prediction: x0
 train:
   stage: teacher
-  epochs: 16
+  epochs: 20
   warmup_epochs: 1
   batch_size: 8
   lr: 0.001
