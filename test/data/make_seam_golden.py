@@ -43,12 +43,18 @@ def main() -> None:
 
     torch.set_num_threads(1)
     tmp = Path(tempfile.mkdtemp(prefix="seam-golden-"))
-    subprocess.run([str(Path(sys.executable).parent / "biloc"), "simulate", "--preset", "tiny", "--out", str(tmp / "sim")],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [str(Path(sys.executable).parent / "biloc"), "simulate", "--preset", "tiny", "--out", str(tmp / "sim")],
+        check=True,
+        capture_output=True,
+    )
     bag = tmp / "sim" / "test_00"
     model, info = load_model(str(MODEL))
-    settings = CacheSettings(projection=ProjectionConfig.from_dict(info.projection),
-                             cloud_topic="/velodyne_points", pose_topic="/ground_truth")
+    settings = CacheSettings(
+        projection=ProjectionConfig.from_dict(info.projection),
+        cloud_topic="/velodyne_points",
+        pose_topic="/ground_truth",
+    )
     build_cache([bag], tmp / "cache", settings)
     cache = FrameCache.open(tmp / "cache", [bag], settings)
     windows, _ = window_indices(cache)
@@ -60,8 +66,15 @@ def main() -> None:
         w = torch.from_numpy(windows)
         dec1 = model.decode(feats[w], k=1, x_init=x1)
         dec8 = model.decode(feats[w], k=8, x_init=x8)
-    arrays = {"stamps_ns": cache.stamps_ns, "windows": windows, "features": feats.numpy(), "x_init_k1": x1.numpy(),
-              "x_init_k8": x8.numpy(), "decode_k1": dec1.numpy(), "decode_k8": dec8.numpy()}
+    arrays = {
+        "stamps_ns": cache.stamps_ns,
+        "windows": windows,
+        "features": feats.numpy(),
+        "x_init_k1": x1.numpy(),
+        "x_init_k8": x8.numpy(),
+        "decode_k1": dec1.numpy(),
+        "decode_k8": dec8.numpy(),
+    }
     for k in (1, 8):
         ev = evaluate_model(str(MODEL), [str(bag)], tmp / f"eval{k}", train_bags=[], hypotheses=k, seed=0)
         p = ev.predictions[0]
@@ -69,10 +82,13 @@ def main() -> None:
         arrays[f"eval_k{k}_t_hyp"] = p.t_hyp
         arrays[f"eval_k{k}_q_hyp"] = p.q_hyp
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    np.savez_compressed(OUT, cpu=np.array(cpu_model()), kernel_path=np.array(kernels.best_path()),
-                        commit=np.array(commit), **arrays)
-    print(f"wrote {OUT} ({OUT.stat().st_size} B): {len(cache)} frames, {len(windows)} windows, "
-          f"cpu {cpu_model()!r}, path {kernels.best_path()}")
+    np.savez_compressed(
+        OUT, cpu=np.array(cpu_model()), kernel_path=np.array(kernels.best_path()), commit=np.array(commit), **arrays
+    )
+    print(
+        f"wrote {OUT} ({OUT.stat().st_size} B): {len(cache)} frames, {len(windows)} windows, "
+        f"cpu {cpu_model()!r}, path {kernels.best_path()}"
+    )
 
 
 if __name__ == "__main__":
