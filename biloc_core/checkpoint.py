@@ -32,6 +32,8 @@ from safetensors.torch import load_file, safe_open, save_file
 from biloc_core.errors import ModelFileError
 
 FORMAT = "biloc-checkpoint/1"
+CHECKPOINT = "checkpoint.safetensors"  # a run folder's latest checkpoint (written every epoch)
+BEST = "best.safetensors"  # a run folder's checkpoint of the lowest validation error
 
 
 @dataclass

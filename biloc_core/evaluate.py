@@ -11,8 +11,9 @@ sequences (bags) have such a frame (:func:`training_passes`); the report adds th
 frames). Learned models and retrieval differ most there: one pass of a place is enough for retrieval, seldom for a
 model.
 
-Calibration with K > 1: the hypotheses' sample covariance Sigma (translation in m^2, rotation as rotation vectors
-about the hypothesis mean in rad^2, + a 1e-9 ridge) against the error e of the mean: NEES = e^T Sigma^-1 e
+Calibration with K > 1: the covariance Sigma the node publishes (:func:`biloc_core.inference.hypothesis_stats`: the
+hypotheses' sample covariance plus a floor of 1e-3 m^2 / 1e-5 rad^2, rotations as rotation vectors of q q_mean^-1
+about the map's fixed axes) against the error e of the K-mean: NEES = e^T Sigma^-1 e
 (3 degrees of freedom: mean 3 when calibrated), the share inside the 1-sigma and 2-sigma ellipsoids (NEES <= 1, 4;
 chi-square(3) expects 0.199 and 0.739) and the horizontal 2-D ellipses of (x, y) (chi-square(2): 0.393, 0.865).
 """
@@ -29,17 +30,20 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from biloc_core.data.cache import CacheSettings, FrameCache, build_cache, frame_poses
+from biloc_core.data.windows import window_indices
+from biloc_core.devices import resolve_device
 from biloc_core.diffusion import x0_bounds
 from biloc_core.errors import ConfigError
 from biloc_core.geometry import (
     euler_from_quat,
-    quat_conj,
-    quat_log,
-    quat_mul,
-    quat_normalize,
+    pose_errors,
+    quat_mean,
     rotation_error_deg,
     translation_error_m,
 )
+from biloc_core.inference import decode_windows, encode_frames, load_localizer
+from biloc_core.retrieval import ScanContextConfig, ScanContextIndex
 
 #: chi-square CDF at 1 and 4 (1- and 2-sigma) for 3 and 2 degrees of freedom
 CHI2_3DOF = (0.198748, 0.738536)
@@ -144,21 +148,7 @@ class Predictions:
                 w.writerow(row)
 
 
-def quat_mean(q: np.ndarray) -> np.ndarray:
-    """Markley mean of unit quaternions along axis -2: (..., K, 4) -> (..., 4) with w >= 0 (sign-invariant)."""
-    q = quat_normalize(q)
-    m = np.einsum("...ki,...kj->...ij", q, q)
-    _, vecs = np.linalg.eigh(m)
-    out = vecs[..., :, -1]
-    return np.where(out[..., :1] < 0, -out, out)
-
-
 # --- errors and summaries -------------------------------------------------------------------------------------
-
-
-def errors(t_hat: np.ndarray, q_hat: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(position error (N,) m, orientation error (N,) deg)."""
-    return translation_error_m(t_hat, t_gt), rotation_error_deg(q_hat, q_gt)
 
 
 def summarize(t_err: np.ndarray, r_err: np.ndarray) -> dict[str, float]:
@@ -240,32 +230,30 @@ def mean_pose(t_train: np.ndarray, q_train: np.ndarray) -> tuple[np.ndarray, np.
 # --- calibration ------------------------------------------------------------------------------------------------
 
 
-def rotvec_between(q_ref: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Rotation vector (..., 3) rad of q_ref^-1 q (the rotation of q seen from q_ref)."""
-    return 2.0 * quat_log(quat_mul(quat_conj(q_ref), q))
-
-
-def _nees(samples: np.ndarray, err: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
-    """samples (N, K, d) deviations from their mean's reference, err (N, d) -> NEES (N,) with the sample covariance."""
-    k = samples.shape[1]
-    dev = samples - samples.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", dev, dev) / max(k - 1, 1) + ridge * np.eye(samples.shape[2])
+def _nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """err (N, d), cov (N, d, d) -> NEES e^T Sigma^-1 e (N,)."""
     sol = np.linalg.solve(cov, err[..., None])[..., 0]
     return np.einsum("ni,ni->n", err, sol)
 
 
 def calibration(t_hyp: np.ndarray, q_hyp: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray) -> dict[str, float]:
-    """Calibration of the K-hypothesis covariance (K >= 2) against the K-mean's error (see the module docstring)."""
+    """Calibration of the K-hypothesis covariance (K >= 2) against the K-mean's error (see the module docstring).
+
+    The covariance and the mean are :func:`biloc_core.inference.hypothesis_stats`' (what the node publishes: the
+    sample covariance plus its floor, rotations about the map's fixed axes), the error that of
+    :func:`biloc_core.inference.pose_error_vector`.
+    """
+    from biloc_core.inference.hypotheses import hypothesis_stats, pose_error_vector
+
     t_hyp = np.asarray(t_hyp, np.float64)
     k = t_hyp.shape[1]
     if k < 2:
         raise ConfigError(f"calibration needs K >= 2 hypotheses per frame; found K = {k}")
-    t_mean = t_hyp.mean(axis=1)
-    q_mean = quat_mean(q_hyp)
-    nees_t = _nees(t_hyp, t_gt - t_mean)
-    nees_xy = _nees(t_hyp[..., :2], (t_gt - t_mean)[:, :2])
-    rv = rotvec_between(q_mean[:, None, :], q_hyp)
-    nees_r = _nees(rv, rotvec_between(q_mean, q_gt))
+    t_mean, q_mean, cov = hypothesis_stats(t_hyp, q_hyp)
+    err = pose_error_vector(t_mean, q_mean, t_gt, q_gt)
+    nees_t = _nees(err[:, :3], cov[:, :3, :3])
+    nees_xy = _nees(err[:, :2], cov[:, :2, :2])
+    nees_r = _nees(err[:, 3:], cov[:, 3:, 3:])
     return {
         "k": int(k),
         "mean_nees_t": float(np.mean(nees_t)),
@@ -282,56 +270,8 @@ def calibration(t_hyp: np.ndarray, q_hyp: np.ndarray, t_gt: np.ndarray, q_gt: np
         "expected_share_1sigma_2d": CHI2_2DOF[0],
         "expected_share_2sigma_2d": CHI2_2DOF[1],
         "expected_mean_nees": 3.0,
-        "mean_std_t_m": float(np.mean(np.sqrt(np.trace(_cov(t_hyp), axis1=1, axis2=2)))),
+        "mean_std_t_m": float(np.mean(np.sqrt(np.trace(cov[:, :3, :3], axis1=1, axis2=2)))),
     }
-
-
-def _cov(samples: np.ndarray) -> np.ndarray:
-    dev = samples - samples.mean(axis=1, keepdims=True)
-    return np.einsum("nki,nkj->nij", dev, dev) / max(samples.shape[1] - 1, 1)
-
-
-# --- model inference --------------------------------------------------------------------------------------------
-
-
-@torch.no_grad()
-def encode_frames(
-    encode: Callable[[torch.Tensor], torch.Tensor],
-    images: Callable[[np.ndarray], np.ndarray],
-    n_frames: int,
-    batch_size: int = 32,
-) -> torch.Tensor:
-    """Every frame encoded once: ``images(indices) -> (n, 5, H, W)`` float32 -> features (n_frames, D)."""
-    out = []
-    for s in range(0, n_frames, batch_size):
-        idx = np.arange(s, min(s + batch_size, n_frames))
-        out.append(encode(torch.from_numpy(np.ascontiguousarray(images(idx), dtype=np.float32))).float())
-    return torch.cat(out, 0)
-
-
-@torch.no_grad()
-def decode_windows(
-    decode: Callable[[torch.Tensor, int, torch.Generator], torch.Tensor],
-    features: torch.Tensor,
-    windows: np.ndarray,
-    k: int,
-    batch_size: int = 32,
-    seed: int = 0,
-) -> torch.Tensor:
-    """Normalised hypotheses of the newest frame of each window.
-
-    Args:
-        decode: ``decode(window_features (B, 3, D), k, generator) -> (B, K, 6)``.
-        features: (F, D) per-frame features; windows: (N, 3) frame indices oldest -> newest.
-    Returns:
-        (N, K, 6).
-    """
-    gen = torch.Generator(device=features.device).manual_seed(seed)
-    out = []
-    for s in range(0, windows.shape[0], batch_size):
-        w = torch.from_numpy(np.asarray(windows[s : s + batch_size], np.int64)).to(features.device)
-        out.append(decode(features[w], k, gen))
-    return torch.cat(out, 0)
 
 
 # --- reports ----------------------------------------------------------------------------------------------------
@@ -402,24 +342,24 @@ def report(preds: Sequence[Predictions]) -> dict[str, dict]:
         SHUFFLED_ROW: {},
     }
     for p in preds:
-        te, re = errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
+        te, re = pose_errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
         rows["model (K=1)"][p.name] = summarize(te, re)
         if p.t_hyp.shape[1] > 1:
             tm, qm = p.kmean()
-            rows["model (K-mean)"][p.name] = summarize(*errors(tm, qm, p.t_gt, p.q_gt))
+            rows["model (K-mean)"][p.name] = summarize(*pose_errors(tm, qm, p.t_gt, p.q_gt))
         if "t_meanpose" in p.extra:
             rows["mean training pose"][p.name] = summarize(
-                *errors(p.extra["t_meanpose"], p.extra["q_meanpose"], p.t_gt, p.q_gt)
+                *pose_errors(p.extra["t_meanpose"], p.extra["q_meanpose"], p.t_gt, p.q_gt)
             )
         if "t_retrieval" in p.extra:
-            rte, rre = errors(p.extra["t_retrieval"], p.extra["q_retrieval"], p.t_gt, p.q_gt)
+            rte, rre = pose_errors(p.extra["t_retrieval"], p.extra["q_retrieval"], p.t_gt, p.q_gt)
             rows["Scan Context retrieval"][p.name] = summarize(rte, rre)
             if p.seen is not None:
                 rows["Scan Context retrieval, seen"][p.name] = summarize(rte[p.seen], rre[p.seen])
                 rows["Scan Context retrieval, novel"][p.name] = summarize(rte[~p.seen], rre[~p.seen])
         if "t_shuffled" in p.extra:
             rows[SHUFFLED_ROW][p.name] = summarize(
-                *errors(p.extra["t_shuffled"], p.extra["q_shuffled"], p.t_gt, p.q_gt)
+                *pose_errors(p.extra["t_shuffled"], p.extra["q_shuffled"], p.t_gt, p.q_gt)
             )
         if p.seen is not None:
             rows["model (K=1), seen"][p.name] = summarize(te[p.seen], re[p.seen])
@@ -481,29 +421,21 @@ def evaluate_model(
     Files written: ``predictions/<seq>.npz`` and ``.csv``, ``results.json`` (all rows), ``table.json`` (the paper's
     format for the K = 1 model), ``results.md``, ``calibration.json`` (K > 1).
     """
-    from biloc_core.data.cache import CacheSettings, FrameCache, build_cache
-    from biloc_core.data.windows import window_indices
-    from biloc_core.projection import ProjectionConfig
-    from biloc_core.retrieval import ScanContextConfig, ScanContextIndex
-    from biloc_core.train import frame_poses, load_model
-
     say = progress or (lambda _msg: None)
     out = os.fspath(out_dir)
     os.makedirs(os.path.join(out, "predictions"), exist_ok=True)
-    from biloc_core.train import resolve_device
-
     dev = resolve_device(device)
-    model, info = load_model(model_path)
+    model, info = load_localizer(model_path)
     model.to(dev)
     k = int(hypotheses or info.hypotheses)
     steps = int(ddim_steps or info.ddim_steps)
     if x0_clip is not None:
         x0_bounds(x0_clip)  # validates
         model.x0_clip = float(x0_clip)
-    model_frame = str(info.training_data.get("pose_frame", "base_link"))
+    model_frame = info.pose_frame
     if frame not in ("base_link", "sensor"):
         raise ConfigError(f"frame must be 'base_link' or 'sensor'; found {frame!r}")
-    proj = ProjectionConfig.from_dict(info.projection)
+    proj = info.projection
     cloud_topic = cloud_topic or info.training_data.get("cloud_topic")
     pose_topic = pose_topic or info.training_data.get("pose_topic")
     settings = CacheSettings(projection=proj, cloud_topic=cloud_topic, pose_topic=pose_topic)
@@ -542,14 +474,15 @@ def evaluate_model(
             lambda x: model.encode(x.to(dev)), lambda idx, lo=lo: cache.images(idx + lo), len(part), batch_size
         )
 
-        def decode(f: torch.Tensor, kk: int, g: torch.Generator) -> torch.Tensor:
-            return model.decode(f, steps=steps, k=kk, generator=g)
+        def decode(f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+            return model.decode(f, steps=steps, k=x.shape[1], x_init=x)
 
-        hyp = decode_windows(decode, feats, windows - lo, k, batch_size, seed)
+        newest_stamps = cache.stamps_ns[windows[:, -1]]
+        hyp = decode_windows(decode, feats, windows - lo, newest_stamps, k, seed, batch_size)
         # the control: every window decoded (K = 1) from ANOTHER window's features, so a model whose answers do not
         # change has learned the pose prior and ignores the scan
         perm = shuffled_windows(windows.shape[0], seed)
-        hyp_shuffled = decode_windows(decode, feats, windows[perm] - lo, 1, batch_size, seed)
+        hyp_shuffled = decode_windows(decode, feats, windows[perm] - lo, newest_stamps, 1, seed, batch_size)
         t_hyp, q_hyp = model.denormalize_poses(hyp)  # (N, K, 3), (N, K, 4) in the model's frame
         t_shuf, q_shuf = model.denormalize_poses(hyp_shuffled)
         newest = windows[:, -1]

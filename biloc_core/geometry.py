@@ -220,3 +220,25 @@ def rotation_error_deg(q_pred: np.ndarray, q_gt: np.ndarray) -> np.ndarray:
 def translation_error_m(t_pred: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
     """3D position error |t_pred - t_gt| in metres, (...,)."""
     return np.linalg.norm(as_f64(t_pred) - as_f64(t_gt), axis=-1)
+
+
+def pose_errors(
+    t_hat: np.ndarray, q_hat: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(position error (...,) m, orientation error (...,) deg) of estimated poses against true ones."""
+    return translation_error_m(t_hat, t_gt), rotation_error_deg(q_hat, q_gt)
+
+
+def quat_mean(q: np.ndarray) -> np.ndarray:
+    """Markley mean of unit quaternions along axis -2: (..., K, 4) -> (..., 4) with w >= 0 (sign-invariant)."""
+    q = quat_normalize(q)
+    m = np.einsum("...ki,...kj->...ij", q, q)
+    _, vecs = np.linalg.eigh(m)
+    out = vecs[..., :, -1]
+    return np.where(out[..., :1] < 0, -out, out)
+
+
+def rotvec_in_parent(q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """Rotation vector (..., 3) rad of q q_ref^-1: the rotation taking ``q_ref`` to ``q`` about the PARENT frame's
+    fixed axes (ROS's covariance convention for a pose's rotation: x, y, z, then rotation about fixed X, Y, Z)."""
+    return 2.0 * quat_log(quat_mul(quat_normalize(q), quat_conj(quat_normalize(q_ref))))

@@ -5,8 +5,11 @@ holds ``format`` = "biloc-model/1" and ``biloc`` = one JSON document with
 
 - ``model``: the architecture (:class:`~biloc_core.models.registry.ModelConfig` ``to_dict``);
 - ``projection``: :class:`~biloc_core.projection.ProjectionConfig` ``to_dict`` (image size, FOV / row mode,
-  per-ring elevations, channel normalisation);
-- ``sensor``: the sensor preset name and its per-ring elevations (deg, vendor ring numbering);
+  channel normalisation, the sensor preset's name and its per-ring elevations in deg, vendor ring numbering: the
+  ONE place the sensor is stored; files written before the inference seam also hold a ``sensor`` entry with the
+  same elevations, which loading checks and drops);
+- ``pose_frame``: the frame whose pose the model predicts, "base_link" or "sensor" (older files: in
+  ``training_data``; absent there too: "base_link");
 - ``extrinsic``: base_link -> sensor transform {"t": [x, y, z] m, "q": [w, x, y, z]};
 - ``stamp_convention``: "start" or "end": whether the training clouds' header stamps mark the sweep start or end;
 - ``pose_stats`` (translation mean / std, m) and ``map_origin`` ([x, y, z] m, float64);
@@ -33,9 +36,11 @@ from biloc_core.errors import BilocError, ModelFileError
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.poses import PoseStats
 from biloc_core.models.registry import ModelConfig, build_model
+from biloc_core.projection import ProjectionConfig
 
 FORMAT = "biloc-model/1"
 STAMP_CONVENTIONS = ("start", "end")
+POSE_FRAMES = ("base_link", "sensor")
 
 
 @dataclass(frozen=True)
@@ -43,9 +48,7 @@ class ModelInfo:
     """Everything a model file carries besides the weights (see the module docstring for the fields)."""
 
     model: ModelConfig
-    projection: dict[str, Any]
-    sensor: str | None
-    ring_elevations_deg: tuple[float, ...] | None
+    projection: ProjectionConfig
     extrinsic_t: tuple[float, float, float]
     extrinsic_q: tuple[float, float, float, float]
     stamp_convention: str
@@ -54,21 +57,23 @@ class ModelInfo:
     scan_period_s: float
     ddim_steps: int
     hypotheses: int
+    pose_frame: str = "base_link"
     training_data: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from biloc_core.projection import ProjectionConfig
-
         def fail(msg: str) -> None:
             raise ModelFileError(msg)
 
-        try:
-            ProjectionConfig.from_dict(dict(self.projection))
-        except BilocError as err:
-            raise ModelFileError(f"projection settings are invalid: {err}") from err
-        except TypeError as err:
-            raise ModelFileError(f"projection settings are malformed: {err}") from err
+        if not isinstance(self.projection, ProjectionConfig):
+            try:
+                object.__setattr__(self, "projection", ProjectionConfig.from_dict(dict(self.projection)))
+            except BilocError as err:
+                raise ModelFileError(f"projection settings are invalid: {err}") from err
+            except (TypeError, ValueError) as err:
+                raise ModelFileError(f"projection settings are malformed: {err}") from err
+        if self.pose_frame not in POSE_FRAMES:
+            fail(f"pose_frame must be one of {POSE_FRAMES}, found {self.pose_frame!r}")
         t = tuple(float(v) for v in self.extrinsic_t)
         q = tuple(float(v) for v in self.extrinsic_q)
         if len(t) != 3 or not all(math.isfinite(v) for v in t):
@@ -86,20 +91,28 @@ class ModelInfo:
             fail(f"ddim_steps must be in [1, {self.model.diffusion.timesteps}], found {self.ddim_steps}")
         if int(self.hypotheses) < 1:
             fail(f"hypotheses must be >= 1, found {self.hypotheses}")
-        rings = None if self.ring_elevations_deg is None else tuple(float(v) for v in self.ring_elevations_deg)
         object.__setattr__(self, "extrinsic_t", t)
         object.__setattr__(self, "extrinsic_q", q)
         object.__setattr__(self, "map_origin", origin)
-        object.__setattr__(self, "ring_elevations_deg", rings)
         object.__setattr__(self, "scan_period_s", float(self.scan_period_s))
         object.__setattr__(self, "ddim_steps", int(self.ddim_steps))
         object.__setattr__(self, "hypotheses", int(self.hypotheses))
 
+    @property
+    def sensor(self) -> str | None:
+        """The sensor preset the model was trained on (None: not from a preset)."""
+        return self.projection.sensor
+
+    @property
+    def ring_elevations_deg(self) -> tuple[float, ...] | None:
+        """Elevation (deg) of each ring number of the training sensor (None for FOV-row models without rings)."""
+        return self.projection.ring_elevations_deg
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "model": self.model.to_dict(),
-            "projection": dict(self.projection),
-            "sensor": {"preset": self.sensor, "ring_elevations_deg": _list(self.ring_elevations_deg)},
+            "projection": self.projection.to_dict(),
+            "pose_frame": self.pose_frame,
             "extrinsic": {"t": list(self.extrinsic_t), "q": list(self.extrinsic_q)},
             "stamp_convention": self.stamp_convention,
             "pose_stats": self.pose_stats.to_dict(),
@@ -117,7 +130,6 @@ class ModelInfo:
         required = (
             "model",
             "projection",
-            "sensor",
             "extrinsic",
             "stamp_convention",
             "pose_stats",
@@ -141,13 +153,12 @@ class ModelInfo:
         except (BilocError, KeyError, TypeError, ValueError) as err:
             raise ModelFileError(f"pose_stats must be {{'mean': [3], 'std': [3]}} with std > 0: {err}") from err
         try:
-            sensor = d["sensor"]
             ext = d["extrinsic"]
-            return cls(
+            training_data = dict(d["training_data"])
+            info = cls(
                 model=model,
                 projection=dict(d["projection"]),
-                sensor=sensor.get("preset"),
-                ring_elevations_deg=sensor.get("ring_elevations_deg"),
+                pose_frame=d.get("pose_frame", training_data.get("pose_frame", "base_link")),
                 extrinsic_t=tuple(ext["t"]),
                 extrinsic_q=tuple(ext["q"]),
                 stamp_convention=d["stamp_convention"],
@@ -156,15 +167,24 @@ class ModelInfo:
                 scan_period_s=d["scan_period_s"],
                 ddim_steps=d["ddim_steps"],
                 hypotheses=d["hypotheses"],
-                training_data=dict(d["training_data"]),
+                training_data=training_data,
                 extra=dict(d.get("extra", {})),
             )
+            old = d.get("sensor")  # files before the seam stored the sensor beside the projection as well
+            if old is not None:
+                rings = old.get("ring_elevations_deg")
+                same = (old.get("preset") == info.sensor) and (
+                    (rings is None) == (info.ring_elevations_deg is None)
+                    and (rings is None or tuple(float(v) for v in rings) == info.ring_elevations_deg)
+                )
+                if not same:
+                    raise ModelFileError(
+                        f"the file's sensor entry {old} disagrees with its projection's sensor {info.sensor!r} / "
+                        f"ring elevations {info.ring_elevations_deg}"
+                    )
+            return info
         except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise ModelFileError(f"model metadata has a malformed field: {err!r}") from err
-
-
-def _list(v: tuple[float, ...] | None) -> list[float] | None:
-    return None if v is None else list(v)
 
 
 def save_model(path: str | os.PathLike, model: Localizer, info: ModelInfo) -> None:

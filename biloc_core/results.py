@@ -72,7 +72,7 @@ class SeqStats:
 
 def _frame_errors(pred: object, which: str) -> tuple[np.ndarray, np.ndarray] | None:
     """Per-frame (position (N,) m, orientation (N,) deg) errors of ``which`` poses; None where not stored."""
-    from biloc_core.evaluate import errors
+    from biloc_core.geometry import pose_errors as errors
 
     if which == "model":
         t_hat, q_hat = pred.t_pred, pred.q_pred

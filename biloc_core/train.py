@@ -41,14 +41,22 @@ import torch.nn.functional as F
 import yaml
 from torch import nn
 
-from biloc_core import modelfile
-from biloc_core.checkpoint import Checkpoint, capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from biloc_core.checkpoint import (
+    BEST,
+    CHECKPOINT,
+    Checkpoint,
+    capture_rng,
+    load_checkpoint,
+    restore_rng,
+    save_checkpoint,
+)
 from biloc_core.config import LOSS_WEIGHTINGS, RunConfig, resolve_path
-from biloc_core.data.cache import CacheSettings, FrameCache, build_cache
+from biloc_core.data.cache import CacheSettings, FrameCache, build_cache, frame_poses
 from biloc_core.data.windows import window_indices
-from biloc_core.errors import CacheError, ConfigError, ModelFileError
-from biloc_core.geometry import compose
-from biloc_core.modelfile import FORMAT as MODEL_FORMAT
+from biloc_core.devices import resolve_device
+from biloc_core.errors import CacheError, ConfigError
+from biloc_core.geometry import pose_errors
+from biloc_core.inference import decode_windows, encode_frames, load_localizer, resolve_checkpoint
 from biloc_core.modelfile import ModelInfo
 from biloc_core.models.denoiser import POSE_DIM
 from biloc_core.models.localizer import WINDOW, Localizer
@@ -57,9 +65,8 @@ from biloc_core.models.registry import ModelConfig, build_model, get_config
 from biloc_core.objectives import AuxiliaryObjective, aux_active, stop_epoch_for
 from biloc_core.optim import WarmupCosine, build_adamw
 from biloc_core.projection import ProjectionConfig
+from biloc_core.seeding import mix_seed
 
-CHECKPOINT = "checkpoint.safetensors"
-BEST = "best.safetensors"
 METRICS = "metrics.jsonl"
 POSE_HEAD = "pose_head"  # checkpoint ``extra`` prefix of the training-only pose head
 
@@ -95,22 +102,6 @@ def cache_settings_from(cfg: RunConfig) -> CacheSettings:
     else:
         proj = ProjectionConfig.from_dict(cfg.data.projection)
     return CacheSettings(projection=proj, cloud_topic=cfg.data.cloud_topic, pose_topic=cfg.data.pose_topic)
-
-
-def frame_poses(cache: FrameCache, pose_frame: str) -> tuple[np.ndarray, np.ndarray]:
-    """Poses (N, 3), (N, 4) of the scored frame: the cached base_link poses, or composed with the bag's extrinsic."""
-    if pose_frame == "base_link":
-        return cache.t, cache.q
-    if pose_frame != "sensor":
-        raise ConfigError(f"pose frame must be 'base_link' or 'sensor'; found {pose_frame!r}")
-    ts, qs = [], []
-    for b, part in enumerate(cache.bags):
-        e = part.meta["extrinsic"]
-        sl = slice(int(cache.offsets[b]), int(cache.offsets[b + 1]))
-        t, q = compose(cache.t[sl], cache.q[sl], np.asarray(e["t"]), np.asarray(e["q"]))
-        ts.append(t)
-        qs.append(q)
-    return np.concatenate(ts), np.concatenate(qs)
 
 
 def open_cache(
@@ -176,9 +167,8 @@ def model_info_for(
     convention = first.get("stamp_convention")
     return ModelInfo(
         model=mcfg,
-        projection=proj.to_dict(),
-        sensor=proj.sensor,
-        ring_elevations_deg=proj.ring_elevations_deg,
+        projection=proj,
+        pose_frame=cfg.data.pose_frame,
         extrinsic_t=tuple(first["extrinsic"]["t"]),
         extrinsic_q=tuple(first["extrinsic"]["q"]),
         stamp_convention=convention if convention in ("start", "end") else "start",
@@ -191,59 +181,12 @@ def model_info_for(
             "bags": [b.name for b in cache.bags],
             "bag_paths": [b.meta["source"]["path"] for b in cache.bags],
             "cache_keys": [b.key for b in cache.bags],
-            "pose_frame": cfg.data.pose_frame,
             "cloud_topic": cfg.data.cloud_topic,
             "pose_topic": cfg.data.pose_topic,
             "stamp_convention_measured": convention,
         },
         extra={"stage": cfg.train.stage, "preset": cfg.model.preset, "teacher": teacher, "aux": cfg.aux.enabled},
     )
-
-
-def load_model(path: str) -> tuple[Localizer, ModelInfo]:
-    """A localizer (eval mode, pose statistics set) from a training checkpoint (or run directory), a model file or a
-    deploy file (``biloc export``: the packed runtime with its C kernels, one kernel thread)."""
-    from biloc_core import deploy
-
-    path = resolve_checkpoint(path)
-    fmt = _file_format(path)
-    if fmt == MODEL_FORMAT:
-        return modelfile.load_model(path)
-    if fmt == deploy.FORMAT:
-        return deploy.load_deploy(path)
-    ck = load_checkpoint(path)
-    info = ModelInfo.from_dict(ck.model_config)
-    model = build_model(info.model)
-    missing, unexpected = model.load_state_dict(ck.model, strict=False)
-    if missing or unexpected:
-        raise ModelFileError(f"{path!r}: weights do not fit the model (missing {missing}, unexpected {unexpected})")
-    model.pose_stats = info.pose_stats
-    model.ddim_steps = info.ddim_steps
-    model.hypotheses = info.hypotheses
-    model.eval()
-    return model, info
-
-
-def _file_format(path: str) -> str | None:
-    from safetensors import safe_open
-
-    if not os.path.isfile(path):
-        raise ModelFileError(f"model file {path!r} does not exist")
-    try:
-        with safe_open(path, framework="pt") as fh:
-            return (fh.metadata() or {}).get("format")
-    except Exception as err:  # safetensors raises its own error types on corrupt input
-        raise ModelFileError(f"{path!r} is not a readable safetensors file: {err}") from err
-
-
-def resolve_checkpoint(path: str) -> str:
-    """A run directory -> its best (else last) checkpoint; a file passes through."""
-    if os.path.isdir(path):
-        for name in (BEST, CHECKPOINT):
-            if os.path.isfile(os.path.join(path, name)):
-                return os.path.join(path, name)
-        raise ModelFileError(f"run directory {path!r} holds no {BEST} or {CHECKPOINT}")
-    return path
 
 
 @torch.no_grad()
@@ -269,10 +212,11 @@ def teacher_features(
         f = part.path / f"teacher-{ident}.npy"
         if not f.exists():
             if model is None:
-                model, info = load_model(path)
-                if ProjectionConfig.from_dict(info.projection) != cache.projection:
+                model, info = load_localizer(path)
+                if info.projection != cache.projection:
                     raise ConfigError(
-                        f"teacher {path!r} was trained on other range images ({info.projection}) than this cache "
+                        f"teacher {path!r} was trained on other range images ({info.projection.to_dict()}) "
+                        f"than this cache "
                         f"({cache.projection.to_dict()}); use the teacher's data settings"
                     )
                 model.to(device)
@@ -325,7 +269,7 @@ def window_noise(
         raise ConfigError(f"train.noise_samples must be >= 1, got {samples}")
     ts, noise = [], []
     for w in window_ids:
-        g = torch.Generator().manual_seed(_mix(seed, epoch, int(w)))
+        g = torch.Generator().manual_seed(mix_seed(seed, epoch, int(w)))
         for _ in range(samples):
             ts.append(torch.randint(0, timesteps, (1,), generator=g))
             n = torch.randn((1, WINDOW, POSE_DIM), generator=g)
@@ -371,8 +315,6 @@ def refresh_feature_standardisation(
 def encode_eval(model: Localizer, cache: FrameCache, frames: np.ndarray, batch_size: int) -> torch.Tensor:
     """(n, D) eval-mode frame features of ``frames`` (global cache indices), in batches of ``batch_size``; the
     model's train / eval mode is restored."""
-    from biloc_core.evaluate import encode_frames
-
     device = next(model.parameters()).device
     was_training = model.training
     model.eval()
@@ -386,11 +328,6 @@ def encode_eval(model: Localizer, cache: FrameCache, frames: np.ndarray, batch_s
 def _evenly_spaced(frames: np.ndarray, n: int) -> np.ndarray:
     """Up to ``n`` evenly spaced entries of ``frames`` (all of them when there are fewer), first and last kept."""
     return frames[np.linspace(0, frames.size - 1, min(n, frames.size)).round().astype(np.int64)]
-
-
-def _mix(*vals: int) -> int:
-    h = hashlib.blake2b(np.asarray(vals, np.int64).tobytes(), digest_size=8).digest()
-    return int.from_bytes(h, "little") & ((1 << 63) - 1)
 
 
 def timestep_weights(model: Localizer, t: torch.Tensor, weighting: str) -> torch.Tensor | None:
@@ -571,21 +508,6 @@ def _init_dist(device: torch.device) -> _Dist:
     return _Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def resolve_device(name: str) -> torch.device:
-    """ "auto" -> the local CUDA device when present (LOCAL_RANK under torchrun), else CPU; or "cpu" / "cuda"."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError(f"train.device is {name!r} but no CUDA device is available")
-        if name == "cuda":
-            name = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
-        torch.cuda.set_device(torch.device(name))
-    elif name != "cpu":
-        raise ConfigError(f"device must be 'auto', 'cpu' or 'cuda[:N]'; found {name!r}")
-    return torch.device(name)
-
-
 def git_description(path: str | os.PathLike | None = None) -> dict[str, Any]:
     """{"commit": hash or None, "dirty": bool or None} of the repository holding this package."""
     here = os.fspath(path) if path else os.path.dirname(os.path.abspath(__file__))
@@ -701,7 +623,7 @@ def train(
     mcfg = model_config_from(cfg)
     model = build_model(mcfg).to(device)
     model.pose_stats = stats
-    torch.manual_seed(_mix(tc.seed, 1, dd.rank))  # dropout / drop-path stream of this rank (DDP syncs the init)
+    torch.manual_seed(mix_seed(tc.seed, 1, dd.rank))  # dropout / drop-path stream of this rank (DDP syncs the init)
     poses_norm = torch.from_numpy(stats.encode(t_all, q_all).astype(np.float32))  # (N, 6)
     t_centred = torch.from_numpy((t_all - np.asarray(stats.mean)).astype(np.float32))  # metres, float32-safe
     q_t = torch.from_numpy(q_all.astype(np.float32))
@@ -948,7 +870,6 @@ def validate(
     The reference frames' (n, D) features are appended to ``reference_features`` when it is given (the training
     loop hands them to the next epoch's feature standardisation, which would encode the same frames again).
     """
-    from biloc_core.evaluate import decode_windows, errors
     from biloc_core.retrieval import nearest_by_feature
 
     was_training = model.training
@@ -969,9 +890,17 @@ def validate(
     poses = torch.from_numpy(stats.encode(t_all[win], q_all[win]).astype(np.float32)).to(device)
     tt, noise = (x.to(device) for x in window_noise(seed, -1, sel, model.schedule.timesteps))
     loss = localization_loss(model, feats[torch.from_numpy(local).to(device)], poses, tt, noise)
-    hyp = decode_windows(lambda f, k, g: model.decode(f, k=k, generator=g), feats, local, 1, cfg.eval.batch_size, seed)
+    hyp = decode_windows(
+        lambda f, x: model.decode(f, k=1, x_init=x),
+        feats,
+        local,
+        cache.stamps_ns[win[:, -1]],
+        1,
+        seed,
+        cfg.eval.batch_size,
+    )
     t_hat, q_hat = model.denormalize_poses(hyp[:, 0])
-    te, re = errors(t_hat, q_hat, t_all[win[:, -1]], q_all[win[:, -1]])
+    te, re = pose_errors(t_hat, q_hat, t_all[win[:, -1]], q_all[win[:, -1]])
     out = {
         "val_loss": float(loss["loss"]),
         "val_mean_t_m": float(te.mean()),

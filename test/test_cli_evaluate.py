@@ -11,7 +11,8 @@ from biloc_core.cli import main
 from biloc_core.config import RunConfig
 from biloc_core.evaluate import SHUFFLED_ROW, Predictions
 from biloc_core.geometry import rotation_error_deg, translation_error_m
-from biloc_core.train import load_model, train
+from biloc_core.inference import load_localizer as load_model
+from biloc_core.train import train
 
 from synthetic_drives import tiny_recipe, write_drive
 

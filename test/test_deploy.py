@@ -28,9 +28,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 def _info(name: str) -> ModelInfo:
     return ModelInfo(
         model=get_config(name),
-        projection=ProjectionConfig.for_sensor("hdl32e").to_dict(),
-        sensor="hdl32e",
-        ring_elevations_deg=None,
+        projection=ProjectionConfig.for_sensor("hdl32e"),
         extrinsic_t=(0.0, 0.0, 1.8),
         extrinsic_q=(1.0, 0.0, 0.0, 0.0),
         stamp_convention="end",

@@ -21,9 +21,7 @@ def _info(name: str = "bhvit-t") -> ModelInfo:
     proj = ProjectionConfig.for_sensor("hdl32e")
     return ModelInfo(
         model=get_config(name),
-        projection=proj.to_dict(),
-        sensor="hdl32e",
-        ring_elevations_deg=get_sensor("hdl32e").ring_elevations_deg,
+        projection=proj,
         extrinsic_t=(0.1, 0.0, 1.8),
         extrinsic_q=(1.0, 0.0, 0.0, 0.0),
         stamp_convention="end",
@@ -63,7 +61,8 @@ def test_round_trip_identical_outputs(saved) -> None:
         a = model.decode(fa[None], steps=3, k=4, generator=g())
         torch.testing.assert_close(a, loaded.decode(fb[None], steps=3, generator=g()), rtol=0, atol=0)
     assert read_model_info(path) == info
-    assert ProjectionConfig.from_dict(info.projection) == ProjectionConfig.for_sensor("hdl32e")
+    assert info.projection == ProjectionConfig.for_sensor("hdl32e")
+    assert info.sensor == "hdl32e" and info.ring_elevations_deg == get_sensor("hdl32e").ring_elevations_deg
 
 
 def test_missing_truncated_and_foreign_files(tmp_path, saved) -> None:

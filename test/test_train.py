@@ -424,8 +424,8 @@ def test_training_with_augmented_copies(drives, tmp_path) -> None:
 
 
 def test_checkpoint_and_exported_model_file_load_the_same_model(drives, tmp_path) -> None:
+    from biloc_core.inference import load_localizer as load_model
     from biloc_core.modelfile import save_model
-    from biloc_core.train import load_model
 
     cfg = RunConfig.from_dict(tiny_recipe(drives[:1], epochs=1, max_steps_per_epoch=1))
     train(cfg, tmp_path / "run")

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
 
     from biloc_core.complexity import count_params
     from biloc_core.deploy import export_deploy
-    from biloc_core.train import load_model
+    from biloc_core.inference import load_localizer as load_model
 
     torch.set_num_threads(1)
     model, info = load_model(args.checkpoint)

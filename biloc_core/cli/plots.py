@@ -11,7 +11,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from biloc_core.evaluate import Predictions, errors
+from biloc_core.evaluate import Predictions
+from biloc_core.geometry import pose_errors as errors
 
 
 def trajectory_plot(p: Predictions, path: str | os.PathLike, title: str | None = None) -> None:

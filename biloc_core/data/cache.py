@@ -30,7 +30,8 @@ import numpy as np
 
 from biloc_core.bags.poses import default_pose_topic, lookup_transform, read_pose_track, read_static_transforms
 from biloc_core.bags.reader import default_cloud_topic, iter_clouds, open_bag
-from biloc_core.errors import CacheError, PoseError
+from biloc_core.errors import CacheError, ConfigError, PoseError
+from biloc_core.geometry import compose
 from biloc_core.projection import ProjectionConfig, project_cloud
 
 SHARD = 512
@@ -423,3 +424,19 @@ class FrameCache:
             m2 = m2 + m2b + delta**2 * n * nb / tot
             n = tot
         return mean, np.sqrt(m2 / max(n, 1))
+
+
+def frame_poses(cache: FrameCache, pose_frame: str) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N, 3), (N, 4) of the scored frame: the cached base_link poses, or composed with the bag's extrinsic."""
+    if pose_frame == "base_link":
+        return cache.t, cache.q
+    if pose_frame != "sensor":
+        raise ConfigError(f"pose frame must be 'base_link' or 'sensor'; found {pose_frame!r}")
+    ts, qs = [], []
+    for b, part in enumerate(cache.bags):
+        e = part.meta["extrinsic"]
+        sl = slice(int(cache.offsets[b]), int(cache.offsets[b + 1]))
+        t, q = compose(cache.t[sl], cache.q[sl], np.asarray(e["t"]), np.asarray(e["q"]))
+        ts.append(t)
+        qs.append(q)
+    return np.concatenate(ts), np.concatenate(qs)

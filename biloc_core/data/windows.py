@@ -1,4 +1,4 @@
-"""The one window definition of the project, used by training, evaluation and the node alike.
+"""Windows over cached recordings: the rule itself is :mod:`biloc_core.window_rule` (shared with the node).
 
 A window ends at frame t and holds the frames nearest to stamp(t) - 4P, stamp(t) - 2P and stamp(t) (oldest first),
 with P the recording's nominal scan period ("three frames with a stride of two"). The pose of frame t, the newest,
@@ -20,14 +20,13 @@ import torch
 from torch.utils.data import Dataset
 
 from biloc_core.data.cache import FrameCache
-
-WINDOW_STRIDES = (4, 2, 0)  # in scan periods before the newest frame, oldest first
+from biloc_core.window_rule import WINDOW_STRIDES, select_window
 
 
 def window_offsets(
     stamps_ns: np.ndarray, period_s: float, strides: Sequence[int] = WINDOW_STRIDES
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Windows over ONE recording.
+    """Windows over ONE recording, every frame as the newest once (:func:`biloc_core.window_rule.select_window`).
 
     Args:
         stamps_ns: (N,) int64 increasing stamps of the recording's frames. period_s: nominal scan period P.
@@ -36,21 +35,9 @@ def window_offsets(
         valid (N,) bool.
     """
     stamps = np.asarray(stamps_ns, np.int64)
-    n = stamps.shape[0]
-    p_ns = period_s * 1e9
-    idx = np.empty((n, len(strides)), np.int64)
-    valid = np.ones(n, bool)
-    for c, k in enumerate(strides):
-        target = stamps - k * p_ns
-        hi = np.clip(np.searchsorted(stamps, target), 0, n - 1)
-        lo = np.clip(hi - 1, 0, n - 1)
-        nearest = np.where(np.abs(stamps[lo] - target) <= np.abs(stamps[hi] - target), lo, hi)
-        before_start = target < stamps[0] - 0.5 * p_ns
-        nearest = np.where(before_start, 0, nearest)
-        off = np.abs(stamps[nearest] - target)
-        valid &= before_start | (off <= 0.5 * p_ns)
-        idx[:, c] = nearest
-    return idx, valid
+    if stamps.shape[0] == 0:
+        return np.zeros((0, len(strides)), np.int64), np.zeros(0, bool)
+    return select_window(stamps, stamps, period_s, strides=strides)
 
 
 def window_indices(cache: FrameCache, bags: Sequence[int] | None = None) -> tuple[np.ndarray, int]:

@@ -19,8 +19,7 @@ from biloc_core.diffusion import DiffusionSchedule, check_prediction, x0_bounds
 from biloc_core.errors import ConfigError
 from biloc_core.models.denoiser import POSE_DIM, PoseDenoiser
 from biloc_core.models.poses import PoseStats
-
-WINDOW = 3
+from biloc_core.window_rule import WINDOW
 
 
 class Localizer(nn.Module):
