@@ -12,6 +12,9 @@
 # students' losses (biloc_core.experiment.FP_TEACHER), batch 8 (the standard profile's), and the demo's bags: its
 # seven training drives and its validation drive. The held-out drives (demo, test_00, test_01) are never named here.
 # Paths are relative to this file. The teacher and the student share one frame cache (runs/demo_cache).
+# Epochs: the whole training had about an hour of CPU on the development machine's 2 cores, shared with other jobs
+# and run at nice 5 (~0.2 steps/s of 8 windows: ~6.5 min per epoch of 86 steps), so the teacher trains 5 epochs
+# and the student (scripts/train_demo_model.sh) as many as fit; docs/demo-model.md has the times.
 name: demo
 data:
   bags: [../data/demo/train_00, ../data/demo/train_01, ../data/demo/train_02, ../data/demo/train_03,
@@ -31,7 +34,7 @@ model:
   prediction: x0
 train:
   stage: teacher
-  epochs: 20
+  epochs: 5                          # the budget: see below
   warmup_epochs: 1
   batch_size: 8
   lr: 0.001
