@@ -42,7 +42,14 @@ from typing import Any
 
 import numpy as np
 
-from biloc_core.bags.messages import ODOMETRY, POINTCLOUD2, POSE_COV_STAMPED, POSE_TYPES, stamp_to_ns
+from biloc_core.bags.messages import (
+    ODOMETRY,
+    POINTCLOUD2,
+    POSE_COV_STAMPED,
+    POSE_TYPES,
+    TF_MESSAGE,
+    stamp_to_ns,
+)
 from biloc_core.bags.poses import PoseTrack, default_pose_topic, read_pose_track
 from biloc_core.bags.reader import (
     connections_for,
@@ -211,7 +218,8 @@ class Estimates:
             no covariance (PoseStamped, TF).
         t_hyp, q_hyp: (N, K, 3), (N, K, 4) hypotheses of the same stamps, or None when none were recorded.
         msgtype: the estimates' message type; bags: the bags read, in order.
-        counts: ``messages`` (estimates read), ``duplicate_stamps`` (dropped: a stamp already seen).
+        counts: ``messages`` (estimate messages read), ``other_frames`` (dropped: in frames other than the ones
+            asked for), ``duplicate_stamps`` (dropped: a stamp already seen).
     """
 
     stamps_ns: np.ndarray
@@ -277,14 +285,21 @@ def _resolve_topic(reader: Any, topic: str) -> str:
     return topic
 
 
-def _covariances(reader: Any, topic: str) -> dict[int, np.ndarray]:
-    """stamp ns -> (6, 6) covariance of the first PoseWithCovarianceStamped / Odometry of each stamp on ``topic``."""
-    out: dict[int, np.ndarray] = {}
-    for _, _, msg in iter_messages(reader, topic, (POSE_COV_STAMPED, ODOMETRY)):
+def _scan_estimates(reader: Any, topic: str, frame_id: str, child_frame_id: str) -> tuple[dict[int, np.ndarray], int]:
+    """One pass over a non-TF estimates topic: (stamp ns -> (6, 6) covariance of the first PoseWithCovarianceStamped
+    / Odometry of each stamp in the frames asked for (empty for PoseStamped), how many messages are in those
+    frames)."""
+    covs: dict[int, np.ndarray] = {}
+    in_frames = 0
+    for _, msgtype, msg in iter_messages(reader, topic, POSE_TYPES):
+        child = str(msg.child_frame_id) if msgtype == ODOMETRY else child_frame_id
+        if str(msg.header.frame_id) != frame_id or child != child_frame_id:
+            continue
+        in_frames += 1
         stamp = stamp_to_ns(msg.header.stamp)
-        if stamp not in out:
-            out[stamp] = np.asarray(msg.pose.covariance, np.float64).reshape(6, 6)
-    return out
+        if msgtype in (POSE_COV_STAMPED, ODOMETRY) and stamp not in covs:
+            covs[stamp] = np.asarray(msg.pose.covariance, np.float64).reshape(6, 6)
+    return covs, in_frames
 
 
 def _hypotheses(reader: Any, topic: str, frame_id: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -329,7 +344,7 @@ def read_estimates(
     covs: dict[int, np.ndarray] = {}
     hyps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     have_hyps: list[bool] = []
-    messages = 0
+    messages = in_frames = 0
     msgtypes: set[str] = set()
     for path in paths:
         with open_bag(path) as reader:
@@ -340,9 +355,14 @@ def read_estimates(
                 raise TopicError(f"estimates bag {path}: {err}") from err
             msgtypes.update(c.msgtype for c in conns)
             messages += sum(c.msgcount for c in conns)
-            tracks.append(read_pose_track(reader, name, frame_id, child_frame_id))
-            if any(c.msgtype in (POSE_COV_STAMPED, ODOMETRY) for c in conns):
-                for stamp, c in _covariances(reader, name).items():
+            track = read_pose_track(reader, name, frame_id, child_frame_id)
+            tracks.append(track)
+            if any(c.msgtype == TF_MESSAGE for c in conns):
+                in_frames += len(track)
+            else:
+                bag_covs, n_in = _scan_estimates(reader, name, frame_id, child_frame_id)
+                in_frames += n_in
+                for stamp, c in bag_covs.items():
                     covs.setdefault(stamp, c)
             hname = _resolve_topic(reader, hypotheses_topic) if hypotheses_topic else None
             present = hname is not None and any(t.name == hname for t in topics(reader))
@@ -376,13 +396,14 @@ def read_estimates(
         if not all(have_hyps):
             raise PoseError(
                 f"hypotheses on {hypotheses_topic} in some estimate bags only ({sum(have_hyps)} of {len(have_hyps)}); "
-                "record them in every bag or pass no hypotheses topic"
+                "record them in every bag, or score without them (no hypotheses topic, --hypotheses-topic '')"
             )
         missing = [int(s) for s in stamps if int(s) not in hyps]
         if missing:
             raise PoseError(
                 f"{len(missing)} of {stamps.size} estimates on {topic} have no hypotheses on {hypotheses_topic} with "
-                f"their stamp (first at {missing[0]} ns); expected one PoseArray per estimate"
+                f"their stamp (first at {missing[0]} ns); expected one PoseArray per estimate (score without them: "
+                "no hypotheses topic, --hypotheses-topic '')"
             )
         ks = sorted({hyps[int(s)][0].shape[0] for s in stamps})
         if len(ks) > 1 or ks[0] == 0:
@@ -400,7 +421,11 @@ def read_estimates(
         frame_id=frame_id,
         child_frame_id=child_frame_id,
         bags=[os.fspath(p) for p in paths],
-        counts={"messages": int(messages), "duplicate_stamps": int(messages - stamps.size)},
+        counts={
+            "messages": int(messages),
+            "other_frames": int(messages - in_frames) if msgtype != TF_MESSAGE else 0,
+            "duplicate_stamps": int(in_frames - stamps.size),
+        },
     )
 
 
@@ -421,7 +446,7 @@ def read_truth(path: str | os.PathLike, topic: str | None = None) -> tuple[PoseT
                 ) from err
         name = _resolve_topic(reader, topic)
         try:
-            if any(c.topic == name and c.msgtype.endswith("TFMessage") for c in reader.connections):
+            if any(c.topic == name and c.msgtype == TF_MESSAGE for c in reader.connections):
                 track = read_pose_track(reader, name, "map", "base_link")
             else:
                 track = read_pose_track(reader, name)
@@ -533,14 +558,15 @@ class Score:
     """What :func:`score_estimates` produced.
 
     Attributes:
-        predictions: evaluate's format: t_hyp / q_hyp = the recorded hypotheses, or the published pose as hypothesis
-            0 when none were recorded; extra: ``t_published`` / ``q_published`` (N, 3) / (N, 4), ``covariance``
+        predictions: evaluate's format (``frame`` = the estimate's index among the stamp-sorted estimates, repeats
+            removed); t_hyp / q_hyp = the recorded hypotheses, or the published pose as hypothesis 0 when none were
+            recorded; extra: ``t_published`` / ``q_published`` (N, 3) / (N, 4), ``covariance``
             (N, 6, 6), ``error`` (N, 6) (:func:`pose_error_vector` of the published pose), ``nees_<block>`` (N,),
             the baselines' ``t_meanpose`` ... ``retrieval_distance``.
         published: the same frames with the published pose as hypothesis 0 (what the rows and plots score).
         rows: {row name: evaluate.table(...)}; calibration: :func:`covariance_calibration`'s summary (or {}).
-        info: inputs, topics, frames and counts (``messages``, ``duplicate_stamps``, ``outside_truth_range``,
-            ``across_truth_gap``, ``scored``).
+        info: inputs, topics, frames and counts (``messages``, ``other_frames``, ``duplicate_stamps``,
+            ``outside_truth_range``, ``across_truth_gap``, ``scored``).
     """
 
     predictions: Predictions
@@ -755,7 +781,8 @@ def results_markdown(score: Score) -> str:
     )
     md.append("")
     md.append(
-        f"{c['messages']} estimates read, {c['duplicate_stamps']} with a repeated stamp dropped, "
+        f"{c['messages']} estimates read, {c['other_frames']} in other frames and {c['duplicate_stamps']} with a "
+        "repeated stamp dropped, "
         f"{c['outside_truth_range']} outside the truth's time range dropped, {c['across_truth_gap']} across a truth "
         f"gap over {info['max_gap_s']} s dropped: **{c['scored']} scored**."
     )

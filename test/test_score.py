@@ -65,11 +65,13 @@ def pose_array_msg(stamp_ns: int, poses: list[tuple[np.ndarray, np.ndarray]], fr
     )
 
 
-def write_estimates(path: Path, ks: list[int], extra: list[tuple[int, np.ndarray]] = (), frame: str = "map") -> None:
+def write_estimates(
+    path: Path, ks: list[int], extra: list[tuple[int, np.ndarray]] = (), frame: str = "map", storage: str = "sqlite3"
+) -> None:
     """Estimates at cloud k (stamp T0 + k / 10 s) with PATTERN's errors and COV_DIAG, plus (stamp, translation
     offset) extras, and 3 hypotheses per stamp (hypothesis 0 off by HYP0_T / HYP0_R)."""
     cov = np.diag(COV_DIAG)
-    with BagWriter(path) as w:
+    with BagWriter(path, storage=storage) as w:
         items = [(T0 + k * S // 10, k / 10, PATTERN_T[k % 4], PATTERN_R[k % 4]) for k in ks]
         items += [(stamp, (stamp - T0) / S, off, np.zeros(3)) for stamp, off in extra]
         for stamp, ts, e_t, e_r in items:
@@ -82,14 +84,18 @@ def write_estimates(path: Path, ks: list[int], extra: list[tuple[int, np.ndarray
 
 @pytest.fixture
 def drive(tmp_path: Path) -> tuple[Path, Path]:
-    """A truth drive (24 clouds, ground truth 0 .. 2.6 s) and a folder of two estimate bags: 20 estimates at clouds
-    0..19, one before and one after the truth's range, and a repeat of cloud 5's stamp in the second bag."""
+    """A truth drive (24 clouds, ground truth 0 .. 2.6 s) and a folder of two estimate bags (sqlite3, mcap): 20
+    estimates at clouds 0..19, one before and one after the truth's range, and a repeat of cloud 5's stamp (9 m off)
+    in the second bag, which the first bag's estimate of that stamp wins."""
     write_drive(tmp_path / "truth", 24)
     est = tmp_path / "estimates"
     est.mkdir()
     write_estimates(est / "a_first", list(range(12)), extra=[(T0 - S, np.zeros(3))])
     write_estimates(
-        est / "b_second", list(range(12, 20)), extra=[(T0 + 5 * S, np.zeros(3)), (T0 + S // 2, [9.0, 0, 0])]
+        est / "b_second",
+        list(range(12, 20)),
+        extra=[(T0 + 5 * S, np.zeros(3)), (T0 + S // 2, [9.0, 0, 0])],
+        storage="mcap",  # as `record --storage mcap` writes
     )
     return tmp_path / "truth", est
 
@@ -103,7 +109,14 @@ def test_score_of_known_offsets_and_covariances(drive: tuple[Path, Path], tmp_pa
     sc = score_estimates(est, truth, tmp_path / "out")
     ks = np.arange(N_SCORED)
     c = sc.info["counts"]
-    assert c == {"messages": 23, "duplicate_stamps": 1, "outside_truth_range": 2, "across_truth_gap": 0, "scored": 20}
+    assert c == {
+        "messages": 23,
+        "other_frames": 0,
+        "duplicate_stamps": 1,
+        "outside_truth_range": 2,
+        "across_truth_gap": 0,
+        "scored": 20,
+    }
     p = sc.predictions
     np.testing.assert_array_equal(p.stamp_ns, T0 + ks * S // 10)
     assert p.t_hyp.shape == (N_SCORED, 3, 3) and p.q_hyp.shape == (N_SCORED, 3, 4)
@@ -172,7 +185,7 @@ def test_cli_with_training_bags_baselines_and_passes(drive: tuple[Path, Path], t
     argv = ["score", "--estimates", str(est), "--truth", str(truth), "--out", str(out)]
     assert main([*argv, "--train-bags", str(tmp_path / "train_a"), str(tmp_path / "train_b")]) == 0
     printed = capsys.readouterr().out
-    assert "20 of 23 estimates scored (1 repeated stamps, 2 outside the truth's range" in printed
+    assert "20 of 23 estimates scored (0 in other frames, 1 repeated stamps, 2 outside the truth's range" in printed
     assert (out / "plots" / "trajectory_truth.png").stat().st_size > 0
     assert (out / "plots" / "error_cdf.png").stat().st_size > 0
     res = json.loads((out / "results.json").read_text())
@@ -299,3 +312,23 @@ def test_chi2_cdf_closed_forms() -> None:
     assert chi2_cdf(1.0, 1) == pytest.approx(math.erf(math.sqrt(0.5)), abs=1e-15)  # 0.6827: one sigma
     assert chi2_cdf(2.0, 5) == pytest.approx(0.150855, abs=1e-6)
     assert chi2_cdf(0.0, 4) == 0.0
+
+
+def test_odometry_estimates_with_covariance_and_other_frames(tmp_path: Path) -> None:
+    """nav_msgs/Odometry estimates are read with their pose covariance; one in another frame is dropped, counted."""
+    write_drive(tmp_path / "truth", 24)
+    cov = np.diag(COV_DIAG)
+    with BagWriter(tmp_path / "odom_est") as w:
+        for k, frame in ((3, "map"), (4, "odom"), (6, "map")):
+            t, q = truth_pose(k / 10)
+            te, qe = offset(t, q, PATTERN_T[k % 4], PATTERN_R[k % 4])
+            stamp = T0 + k * S // 10
+            w.write_raw(
+                "/odom", m.ODOMETRY, stamp, m.make_odometry(stamp, frame, "base_link", te, qe, pose_covariance=cov)
+            )
+    sc = score_estimates(tmp_path / "odom_est", tmp_path / "truth", topic="odom")  # the leading slash may be left out
+    assert sc.info["counts"]["other_frames"] == 1 and sc.info["counts"]["scored"] == 2
+    np.testing.assert_array_equal(sc.predictions.frame, [0, 1])
+    # clouds 3 and 6: pattern rows 3 and 2
+    np.testing.assert_allclose(sc.predictions.extra["nees_translation_3d"], NEES_T[[3, 2]], atol=1e-9)
+    assert sc.calibration["rotation_3d"]["mean_nees"] == pytest.approx(NEES_R[[3, 2]].mean(), abs=1e-9)

@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
         error_cdf_plot([p], os.path.join(plots, "error_cdf.png"))
     c = sc.info["counts"]
     print(
-        f"{c['scored']} of {c['messages']} estimates scored ({c['duplicate_stamps']} repeated stamps, "
+        f"{c['scored']} of {c['messages']} estimates scored ({c['other_frames']} in other frames, "
+        f"{c['duplicate_stamps']} repeated stamps, "
         f"{c['outside_truth_range']} outside the truth's range, {c['across_truth_gap']} across truth gaps dropped)"
     )
     print(markdown_table(sc.rows), end="")
