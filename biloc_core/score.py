@@ -442,7 +442,8 @@ def read_truth(path: str | os.PathLike, topic: str | None = None) -> tuple[PoseT
             except TopicError as err:
                 raise TopicError(
                     f"truth bag {path}: no ground-truth pose topic chosen ({err}); expected /ground_truth or one "
-                    f"Odometry / PoseStamped / PoseWithCovarianceStamped topic; the bag has: {describe_topics(reader)}"
+                    "Odometry / PoseStamped / PoseWithCovarianceStamped topic, or a topic named (--truth-topic); "
+                    f"the bag has: {describe_topics(reader)}"
                 ) from err
         name = _resolve_topic(reader, topic)
         try:

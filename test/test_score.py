@@ -247,6 +247,9 @@ def test_pose_stamped_estimates_from_a_ros1_bag_are_interpolated(tmp_path: Path)
     np.testing.assert_allclose(sc.predictions.extra["error"][:, 2], -0.1 * np.arange(10), atol=1e-9)
     np.testing.assert_allclose(sc.predictions.extra["error"][:, [0, 1, 3, 4, 5]], 0.0, atol=1e-9)
     assert sc.predictions.t_hyp.shape == (10, 1, 3) and sc.calibration == {}
+    # truth samples 20 ms apart: with a 15 ms gap limit every midpoint lies across a gap
+    with pytest.raises(PoseError, match=r"0 outside its range, 10 across gaps"):
+        score_estimates(path, tmp_path / "truth", max_gap_s=0.015)
     assert sc.rows["published pose"]["sequences"]["truth"]["mean_t_m"] == pytest.approx(0.45, abs=1e-9)
     assert (
         "No calibration: geometry_msgs/msg/PoseStamped carries no covariance."
