@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from biloc_core.consistency import chi2_cdf, nees
 from biloc_core.data.cache import CacheSettings, FrameCache, build_cache, frame_poses
 from biloc_core.data.windows import window_indices
 from biloc_core.devices import resolve_device
@@ -46,8 +47,8 @@ from biloc_core.inference import decode_windows, encode_frames, load_localizer
 from biloc_core.retrieval import ScanContextConfig, ScanContextIndex
 
 #: chi-square CDF at 1 and 4 (1- and 2-sigma) for 3 and 2 degrees of freedom
-CHI2_3DOF = (0.198748, 0.738536)
-CHI2_2DOF = (1.0 - math.exp(-0.5), 1.0 - math.exp(-2.0))
+CHI2_3DOF = (chi2_cdf(1.0, 3), chi2_cdf(4.0, 3))
+CHI2_2DOF = (chi2_cdf(1.0, 2), chi2_cdf(4.0, 2))
 STAT_KEYS = ("mean_t_m", "mean_r_deg", "median_t_m", "median_r_deg")
 
 
@@ -230,12 +231,6 @@ def mean_pose(t_train: np.ndarray, q_train: np.ndarray) -> tuple[np.ndarray, np.
 # --- calibration ------------------------------------------------------------------------------------------------
 
 
-def _nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """err (N, d), cov (N, d, d) -> NEES e^T Sigma^-1 e (N,)."""
-    sol = np.linalg.solve(cov, err[..., None])[..., 0]
-    return np.einsum("ni,ni->n", err, sol)
-
-
 def calibration(t_hyp: np.ndarray, q_hyp: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray) -> dict[str, float]:
     """Calibration of the K-hypothesis covariance (K >= 2) against the K-mean's error (see the module docstring).
 
@@ -251,9 +246,9 @@ def calibration(t_hyp: np.ndarray, q_hyp: np.ndarray, t_gt: np.ndarray, q_gt: np
         raise ConfigError(f"calibration needs K >= 2 hypotheses per frame; found K = {k}")
     t_mean, q_mean, cov = hypothesis_stats(t_hyp, q_hyp)
     err = pose_error_vector(t_mean, q_mean, t_gt, q_gt)
-    nees_t = _nees(err[:, :3], cov[:, :3, :3])
-    nees_xy = _nees(err[:, :2], cov[:, :2, :2])
-    nees_r = _nees(err[:, 3:], cov[:, 3:, 3:])
+    nees_t = nees(err[:, :3], cov[:, :3, :3])[0]
+    nees_xy = nees(err[:, :2], cov[:, :2, :2])[0]
+    nees_r = nees(err[:, 3:], cov[:, 3:, 3:])[0]
     return {
         "k": int(k),
         "mean_nees_t": float(np.mean(nees_t)),

@@ -13,15 +13,12 @@ estimate of a stamp is kept, e.g. after a looped replay).
 
 Errors are evaluate's: position |t^ - t| (m, 3D), orientation 2 arccos|<q^, q>| (deg).
 
-Calibration of the messages' covariance. The 6x6 covariance is ROS's: row-major over (x, y, z, rotation about the
-parent (map) frame's fixed X, Y, Z axes), m^2 and rad^2. The error vector of an estimate is
-e = (t_true - t_est, rotvec(q_true q_est^-1)) (:func:`pose_error_vector`): the rotation error is the small rotation
-that, applied in the parent frame, takes the estimate to the truth, i.e. the same axes as the covariance's rotation
-block. For each block B of the covariance (translation 3D, horizontal xy 2D, rotation 3D, the whole pose 6D) the
-normalised estimation error squared NEES_B = e_B^T Sigma_B^-1 e_B follows chi-square(dim B) when the covariance is
-right: mean dim B, and a share chi2_cdf(1, d) inside the 1-sigma ellipsoid (NEES <= 1) and chi2_cdf(4, d) inside the
-2-sigma one (3D: 0.199 / 0.739; 2D: 0.393 / 0.865; 6D: 0.014 / 0.323). Blocks that are not finite and positive
-definite (no covariance, all zeros, ROS's -1 "unknown") are left out of that block and counted.
+Calibration of the messages' covariance (ROS's 6x6: x, y, z, rotation about the map's fixed X, Y, Z axes; m^2,
+rad^2) against the error vector of :func:`biloc_core.inference.pose_error_vector` (t_true - t_est,
+rotvec(q_true q_est^-1)), block by block (translation 3D, horizontal xy 2D, rotation 3D, pose 6D): NEES and the
+shares inside the 1- and 2-sigma ellipsoids against chi-square (:func:`biloc_core.consistency.covariance_calibration`).
+Blocks that are not finite and positive definite (no covariance, all zeros, ROS's -1 "unknown") are left out of that
+block and counted.
 
 Baselines with training bags: the mean training pose and Scan Context retrieval (:mod:`biloc_core.retrieval`) over
 the training bags' clouds; the query of an estimate is the truth bag's cloud with the estimate's stamp. The
@@ -33,7 +30,6 @@ training passes are evaluate's (:func:`~biloc_core.evaluate.training_passes`, :f
 from __future__ import annotations
 
 import csv
-import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -59,10 +55,10 @@ from biloc_core.bags.reader import (
     open_bag,
     topics,
 )
+from biloc_core.consistency import BLOCK_TITLES, BLOCKS, covariance_calibration
 from biloc_core.errors import BagError, PoseError, TopicError
 from biloc_core.evaluate import (
     Predictions,
-    errors,
     markdown_table,
     mean_pose,
     report,
@@ -71,7 +67,8 @@ from biloc_core.evaluate import (
     training_passes,
     write_json,
 )
-from biloc_core.geometry import quat_conj, quat_log, quat_mul, quat_normalize
+from biloc_core.geometry import pose_errors, quat_normalize
+from biloc_core.inference.hypotheses import pose_error_vector
 from biloc_core.pointcloud import decode_message
 from biloc_core.retrieval import ScanContextConfig, ScanContextIndex, scan_context
 
@@ -79,129 +76,8 @@ POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 DEFAULT_TOPIC = "/pose"
 HYPOTHESES_TOPIC = "/pose_hypotheses"
 
-#: calibration blocks of the 6x6 covariance: name -> indices into (x, y, z, rot X, rot Y, rot Z)
-BLOCKS: dict[str, tuple[int, ...]] = {
-    "translation_3d": (0, 1, 2),
-    "horizontal_xy": (0, 1),
-    "rotation_3d": (3, 4, 5),
-    "pose_6d": (0, 1, 2, 3, 4, 5),
-}
-BLOCK_TITLES = {
-    "translation_3d": "translation (3D)",
-    "horizontal_xy": "horizontal x, y (2D)",
-    "rotation_3d": "rotation (3D)",
-    "pose_6d": "pose (6D)",
-}
 PUBLISHED_ROW = "published pose"
 HYPOTHESIS0_ROW = "hypothesis 0"
-
-
-# --- the error vector, NEES and chi-square ------------------------------------------------------------------------
-
-
-def pose_error_vector(t_true: np.ndarray, q_true: np.ndarray, t_est: np.ndarray, q_est: np.ndarray) -> np.ndarray:
-    """The 6-D error of estimates in the convention of ROS's pose covariance.
-
-    Args:
-        t_true, t_est: (..., 3) metres in the parent (map) frame; q_true, q_est: (..., 4) (w, x, y, z), the
-            orientation of the child (base_link) in the parent frame.
-    Returns:
-        (..., 6) float64: (t_true - t_est) in metres, then the rotation vector (rad) of q_true q_est^-1, so that
-        q_true = exp(e_r) q_est: a rotation about the parent frame's fixed X, Y, Z axes applied to the estimate, the
-        axes of the rotation block of a PoseWithCovariance's covariance. Its norm is the orientation error in rad.
-    """
-    t_true, t_est = np.asarray(t_true, np.float64), np.asarray(t_est, np.float64)
-    rot = 2.0 * quat_log(quat_mul(quat_normalize(q_true), quat_conj(quat_normalize(q_est))))
-    return np.concatenate([t_true - t_est, rot], axis=-1)
-
-
-def nees(err: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised estimation error squared e^T Sigma^-1 e of each row.
-
-    Args:
-        err: (N, d) errors; cov: (N, d, d) covariances in the same units (symmetrised here).
-    Returns:
-        (nees (N,) float64, NaN where invalid; valid (N,) bool: the covariance is finite and positive definite).
-    """
-    err = np.asarray(err, np.float64)
-    cov = np.asarray(cov, np.float64)
-    n, d = err.shape
-    sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    finite = np.isfinite(sym).all(axis=(1, 2)) & np.isfinite(err).all(axis=1)
-    safe = np.where(finite[:, None, None], sym, np.eye(d))
-    eig = np.linalg.eigvalsh(safe)
-    valid = finite & (eig[:, 0] > 1e-12 * np.maximum(eig[:, -1], 0.0)) & (eig[:, -1] > 0.0)
-    out = np.full(n, np.nan)
-    if valid.any():
-        sol = np.linalg.solve(safe[valid], err[valid][..., None])[..., 0]
-        out[valid] = np.einsum("ni,ni->n", err[valid], sol)
-    return out, valid
-
-
-def chi2_cdf(x: float, dof: int) -> float:
-    """Chi-square CDF P(X <= x) for an integer number of degrees of freedom (closed forms of the regularised lower
-    incomplete gamma function: a finite Poisson sum for even dof, erf plus a finite sum for odd dof)."""
-    if dof < 1:
-        raise ValueError(f"degrees of freedom must be >= 1; found {dof}")
-    if x <= 0:
-        return 0.0
-    h = x / 2.0
-    if dof % 2 == 0:
-        term, total = 1.0, 1.0
-        for i in range(1, dof // 2):
-            term *= h / i
-            total += term
-        return 1.0 - math.exp(-h) * total
-    # odd: erf(sqrt(x/2)) - sqrt(2x/pi) e^{-x/2} sum_{i=0}^{(dof-3)/2} x^i / (1 * 3 * ... * (2i + 1))
-    term, total = 1.0, 0.0
-    for i in range((dof - 1) // 2):
-        term = 1.0 if i == 0 else term * x / (2 * i + 1)
-        total += term
-    return math.erf(math.sqrt(h)) - math.sqrt(2.0 * x / math.pi) * math.exp(-h) * total
-
-
-def covariance_calibration(err: np.ndarray, cov: np.ndarray) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """Calibration of recorded covariances against the errors they should describe.
-
-    Args:
-        err: (N, 6) error vectors (:func:`pose_error_vector`); cov: (N, 6, 6) ROS covariances (NaN rows where an
-            estimate had none).
-    Returns:
-        (summary, per-row NEES): summary[block] for each of :data:`BLOCKS` holds ``dof``, ``n`` (rows with a valid
-        block), ``without_covariance`` (rows without), ``mean_nees``, ``median_nees``, ``share_1sigma``,
-        ``share_2sigma`` and their chi-square expectations ``expected_*``; summary also has ``mean_std_t_m``
-        (mean sqrt(trace Sigma_t)) and ``mean_std_r_deg``. per-row: block -> (N,) NEES, NaN where invalid.
-    """
-    err = np.asarray(err, np.float64)
-    cov = np.asarray(cov, np.float64)
-    summary: dict[str, Any] = {}
-    per_row: dict[str, np.ndarray] = {}
-    for name, idx in BLOCKS.items():
-        ix = np.asarray(idx)
-        values, valid = nees(err[:, ix], cov[:, ix[:, None], ix[None, :]])
-        per_row[name] = values
-        v = values[valid]
-        d = len(idx)
-        summary[name] = {
-            "dof": d,
-            "n": int(valid.sum()),
-            "without_covariance": int((~valid).sum()),
-            "mean_nees": float(np.mean(v)) if v.size else math.nan,
-            "median_nees": float(np.median(v)) if v.size else math.nan,
-            "share_1sigma": float(np.mean(v <= 1.0)) if v.size else math.nan,
-            "share_2sigma": float(np.mean(v <= 4.0)) if v.size else math.nan,
-            "expected_mean_nees": float(d),
-            "expected_share_1sigma": chi2_cdf(1.0, d),
-            "expected_share_2sigma": chi2_cdf(4.0, d),
-        }
-    for key, block, idx, scale in (
-        ("mean_std_t_m", "translation_3d", [0, 1, 2], 1.0),
-        ("mean_std_r_deg", "rotation_3d", [3, 4, 5], math.degrees(1.0)),
-    ):
-        ok = ~np.isnan(per_row[block])
-        tr = np.trace(cov[ok][:, idx][:, :, idx], axis1=1, axis2=2)
-        summary[key] = float(np.mean(np.sqrt(tr)) * scale) if tr.size else math.nan
-    return summary, per_row
 
 
 # --- reading estimates ----------------------------------------------------------------------------------------------
@@ -561,11 +437,12 @@ class Score:
     Attributes:
         predictions: evaluate's format (``frame`` = the estimate's index among the stamp-sorted estimates, repeats
             removed); t_hyp / q_hyp = the recorded hypotheses, or the published pose as hypothesis 0 when none were
-            recorded; extra: ``t_published`` / ``q_published`` (N, 3) / (N, 4), ``covariance``
-            (N, 6, 6), ``error`` (N, 6) (:func:`pose_error_vector` of the published pose), ``nees_<block>`` (N,),
+            recorded; extra: ``t_published`` / ``q_published`` (N, 3) / (N, 4), ``covariance`` (N, 6, 6), ``error``
+            (N, 6) (:func:`~biloc_core.inference.pose_error_vector` of the published pose), ``nees_<block>`` (N,),
             the baselines' ``t_meanpose`` ... ``retrieval_distance``.
         published: the same frames with the published pose as hypothesis 0 (what the rows and plots score).
-        rows: {row name: evaluate.table(...)}; calibration: :func:`covariance_calibration`'s summary (or {}).
+        rows: {row name: evaluate.table(...)}.
+        calibration: :func:`~biloc_core.consistency.covariance_calibration`'s summary (or {}).
         info: inputs, topics, frames and counts (``messages``, ``other_frames``, ``duplicate_stamps``,
             ``outside_truth_range``, ``across_truth_gap``, ``scored``).
     """
@@ -651,7 +528,7 @@ def score_estimates(
         t_hyp, q_hyp = est.t_hyp, est.q_hyp
     else:
         t_hyp, q_hyp = est.t[:, None, :], est.q[:, None, :]
-    err = pose_error_vector(t_gt, q_gt, est.t, est.q)
+    err = pose_error_vector(est.t, est.q, t_gt, q_gt)
     extra: dict[str, np.ndarray] = {"t_published": est.t, "q_published": est.q, "error": err}
     calib: dict[str, Any] = {}
     nees_rows: dict[str, np.ndarray] = {}
@@ -706,7 +583,7 @@ def score_estimates(
     base_rows = _rename_rows(report([published]))
     rows: dict[str, dict] = {PUBLISHED_ROW: base_rows.pop(PUBLISHED_ROW)}
     if est.t_hyp is not None and est.q_hyp is not None:
-        rows[HYPOTHESIS0_ROW] = table({name: summarize(*errors(est.t_hyp[:, 0], est.q_hyp[:, 0], t_gt, q_gt))})
+        rows[HYPOTHESIS0_ROW] = table({name: summarize(*pose_errors(est.t_hyp[:, 0], est.q_hyp[:, 0], t_gt, q_gt))})
     rows.update(base_rows)
     info = {
         "estimates": [os.fspath(b) for b in bags],
@@ -750,7 +627,7 @@ def write_outputs(score: Score, out_dir: str | os.PathLike, nees_rows: dict[str,
 def _estimates_csv(score: Score, path: Path, nees_rows: dict[str, np.ndarray]) -> None:
     """Per stamp: the published pose, its errors, its covariance diagonal and NEES per block."""
     p = score.published
-    te, re = errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
+    te, re = pose_errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
     cov = score.predictions.extra.get("covariance")
     cols = ["frame", "stamp_ns", "tx_hat", "ty_hat", "tz_hat", "qw_hat", "qx_hat", "qy_hat", "qz_hat"]
     cols += ["err_t_m", "err_r_deg"]

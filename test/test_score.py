@@ -12,16 +12,12 @@ import pytest
 from biloc_core.bags import messages as m
 from biloc_core.bags.writer import BagWriter
 from biloc_core.cli import main
+from biloc_core.consistency import chi2_cdf, covariance_calibration, nees
 from biloc_core.errors import BagError, PoseError, TopicError
 from biloc_core.evaluate import CHI2_2DOF, CHI2_3DOF, Predictions, mean_pose
 from biloc_core.geometry import quat_exp, quat_from_euler, quat_mul
-from biloc_core.score import (
-    chi2_cdf,
-    covariance_calibration,
-    nees,
-    pose_error_vector,
-    score_estimates,
-)
+from biloc_core.inference import pose_error_vector
+from biloc_core.score import score_estimates
 
 from synthetic_drives import T0, S, write_drive
 
@@ -290,7 +286,7 @@ def test_error_vector_is_in_the_parent_frame() -> None:
     q_est = quat_from_euler(0.0, 0.0, np.pi / 2)
     r = np.array([0.2, 0.0, 0.0])
     q_true = quat_mul(quat_exp(r / 2), q_est)
-    e = pose_error_vector(np.array([1.0, 2.0, 3.0]), q_true, np.array([0.5, 2.0, 2.0]), q_est)
+    e = pose_error_vector(np.array([0.5, 2.0, 2.0]), q_est, np.array([1.0, 2.0, 3.0]), q_true)
     np.testing.assert_allclose(e, [0.5, 0.0, 1.0, 0.2, 0.0, 0.0], atol=1e-12)
 
 
