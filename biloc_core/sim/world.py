@@ -172,9 +172,19 @@ def _footprint_samples(b: Building, step: float = 2.0, pad: float = 0.0) -> np.n
     return np.c_[b.x + c * u.ravel() - s * v.ravel(), b.y + s * u.ravel() + c * v.ravel()]
 
 
+def _world_rng(seed: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), 0x5117])
+
+
+def street_plan(seed: int) -> RoadNetwork:
+    """The streets of the district of ``seed`` alone (the first draws of :func:`build_world`; milliseconds), e.g. to
+    draw trajectories over the map."""
+    return build_road_network(_world_rng(seed))
+
+
 def build_world(seed: int) -> World:
     """The district of ``seed`` (deterministic: same seed, same arrays)."""
-    rng = np.random.default_rng([int(seed), 0x5117])
+    rng = _world_rng(seed)
     net = build_road_network(rng)
     rows, cols = net.grid_shape
     blocks = [(r, c) for r in range(rows - 1) for c in range(cols - 1)]
