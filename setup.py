@@ -44,7 +44,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
     ],
     python_requires=">=3.10",
     zip_safe=False,
@@ -55,6 +55,8 @@ setup(
     entry_points={
         "console_scripts": [
             "biloc = biloc_core.cli:main",
+            "replay = biloc_ros.replay:main",
+            "record = biloc_ros.record:main",
         ],
     },
 )
