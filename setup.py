@@ -57,6 +57,7 @@ setup(
             "biloc = biloc_core.cli:main",
             "replay = biloc_ros.replay:main",
             "record = biloc_ros.record:main",
+            "localizer = biloc_ros.localizer:main",
         ],
     },
 )

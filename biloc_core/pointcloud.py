@@ -276,6 +276,21 @@ def _normalise_time(field: Field, values: np.ndarray, stamp_ns: int | None) -> n
     return (v - float(stamp_ns)) * 1e-9
 
 
+UNKNOWN_CONVENTION = "unknown"
+
+
+def sweep_convention(times_s: np.ndarray) -> str:
+    """Whether a header stamp marks the sweep's start or end, from per-point times (s, relative to it, e.g.
+    :attr:`Cloud.time`, or per-cloud medians): "start" if they run forward from the stamp (median > 0), "end" if they
+    run up to it (median < 0), "unknown" without finite times or at a median of exactly 0."""
+    t = np.asarray(times_s, np.float64)
+    t = t[np.isfinite(t)]
+    if t.size == 0:
+        return UNKNOWN_CONVENTION
+    med = float(np.median(t))
+    return "start" if med > 0 else "end" if med < 0 else UNKNOWN_CONVENTION
+
+
 def _buffer(data: Any) -> np.ndarray | bytes:
     """The message's bytes without a copy where the container exports a buffer (rclpy: array.array('B'))."""
     if isinstance(data, np.ndarray):

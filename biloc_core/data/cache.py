@@ -32,6 +32,7 @@ from biloc_core.bags.poses import default_pose_topic, lookup_transform, read_pos
 from biloc_core.bags.reader import default_cloud_topic, iter_clouds, open_bag
 from biloc_core.errors import CacheError, ConfigError, PoseError
 from biloc_core.geometry import compose
+from biloc_core.pointcloud import sweep_convention
 from biloc_core.projection import ProjectionConfig, project_cloud
 
 SHARD = 512
@@ -107,11 +108,8 @@ def bag_key(bag: Path, settings: CacheSettings) -> str:
 
 
 def _stamp_convention(times: list[float]) -> str:
-    """'start' if per-point times run forward from the stamp, 'end' if they run up to it."""
-    if not times:
-        return "unknown"
-    med = float(np.median(times))
-    return "start" if med > 0 else "end" if med < 0 else "unknown"
+    """'start' if per-point times run forward from the stamp, 'end' if they run up to it (per-cloud medians)."""
+    return sweep_convention(np.asarray(times, np.float64))
 
 
 def _extrinsic(reader: Any, settings: CacheSettings, sensor_frame: str) -> tuple[np.ndarray, np.ndarray, str]:

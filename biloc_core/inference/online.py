@@ -6,7 +6,7 @@
    (``duplicate_stamp`` / ``out_of_order``); a larger jump back (a bag loop, a restarted /clock) or a forward gap
    beyond ``max_gap_s`` resets the stream: that scan is not answered (``reset_backwards`` / ``reset_gap``) and
    becomes the first frame of the new stream;
-2. the sensor check over the first clouds: the fields the projection needs, the ring count and the per-ring median
+2. the sensor check over the first clouds with at least ``min_valid_points`` points: the fields the projection needs, the ring count and the per-ring median
    elevations against the model's (``SENSOR_TOLERANCE_DEG``); a mismatch is sticky (``sensor_mismatch``);
 3. projection with the model's settings, rounded to ``image_dtype``, and ONE encoding per scan into a small ring of
    features (the frames of the last ``(max stride + 1) P``);
@@ -162,6 +162,11 @@ class OnlineLocalizer:
         self.extrinsic_source = source
 
     @property
+    def extrinsic(self) -> tuple[np.ndarray, np.ndarray]:
+        """The base -> sensor transform in use: t (3,) m, q (4,) (w, x, y, z); see ``extrinsic_source``."""
+        return self._e_actual
+
+    @property
     def sensor_mismatch(self) -> str | None:
         """Why the clouds do not fit the model's sensor, once the sensor check found so; else None."""
         return self._mismatch
@@ -192,7 +197,11 @@ class OnlineLocalizer:
                 reset_reason = DropReason.RESET_BACKWARDS
             elif d > self.max_gap_ns:
                 reset_reason = DropReason.RESET_GAP
-        if self._mismatch is None and self._checked < SENSOR_CHECK_CLOUDS:
+        if (
+            self._mismatch is None
+            and self._checked < SENSOR_CHECK_CLOUDS
+            and len(cloud) >= max(self.settings.min_valid_points, 1)
+        ):  # an empty or all-NaN cloud shows nothing of the sensor: it must not use up the check
             self._mismatch = _sensor_mismatch(cloud, self.projection, self.sensor)
             self._checked += 1
         if self._mismatch is not None:
