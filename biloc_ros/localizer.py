@@ -468,7 +468,7 @@ class LocalizerNode(LifecycleNode):
         self._pubs["pose"].publish(msg)
         arr = PoseArray()
         arr.header.stamp, arr.header.frame_id = stamp, frame
-        arr.poses = [_pose_msg(t, q) for t, q in zip(est.t_hyp, est.q_hyp)]
+        arr.poses = [_pose_msg(t, q) for t, q in zip(est.t_hyp, est.q_hyp, strict=True)]
         self._pubs["hypotheses"].publish(arr)
         if "odom" in self._pubs:
             self._pubs["odom"].publish(self._odometry(est, stamp))

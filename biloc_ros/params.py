@@ -1,5 +1,6 @@
-"""The localizer node's ROS parameters: every field of :class:`~biloc_core.inference.LocalizerSettings` under its own
-name (description and range from :func:`~biloc_core.inference.setting_specs`), plus the node's own (:data:`NODE_PARAMS`).
+"""The localizer node's ROS parameters: every field of :class:`~biloc_core.inference.LocalizerSettings` under its
+own name (description and range from :func:`~biloc_core.inference.setting_specs`), plus the node's own
+(:data:`NODE_PARAMS`).
 
 All are declared with a ``ParameterDescriptor`` (description, integer / floating-point range, the accepted choices in
 ``additional_constraints``) and read at ``configure``: a change takes effect at the next configure. The values are

@@ -6,7 +6,8 @@
    (``duplicate_stamp`` / ``out_of_order``); a larger jump back (a bag loop, a restarted /clock) or a forward gap
    beyond ``max_gap_s`` resets the stream: that scan is not answered (``reset_backwards`` / ``reset_gap``) and
    becomes the first frame of the new stream;
-2. the sensor check over the first clouds with at least ``min_valid_points`` points: the fields the projection needs, the ring count and the per-ring median
+2. the sensor check over the first clouds with at least ``min_valid_points`` points: the fields the projection
+   needs, the ring count and the per-ring median
    elevations against the model's (``SENSOR_TOLERANCE_DEG``); a mismatch is sticky (``sensor_mismatch``);
 3. projection with the model's settings, rounded to ``image_dtype``, and ONE encoding per scan into a small ring of
    features (the frames of the last ``(max stride + 1) P``);
