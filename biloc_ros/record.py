@@ -113,24 +113,40 @@ class Recorder(Node):
         self.writer.write(conn, self.get_clock().now().nanoseconds, raw)
         self.counts[topic] += 1
 
+    def drain(self) -> int:
+        """Take every message already received by a subscription but not yet handed to a callback (the executor has
+        stopped) and write it; returns how many. This is what makes 'nothing received is lost' hold at a signal."""
+        taken = 0
+        for sub in self.subs:
+            while True:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, sub.raw)
+                if got is None:
+                    break
+                sub.callback(got[0])
+                taken += 1
+        return taken
+
     def close(self) -> None:
-        """Shutdown hook: close the bag (after the executor stopped, so no callback writes meanwhile)."""
-        self.writer.close()
+        """Shutdown hook: write what is still queued, close the bag (the executor has stopped: no callback runs
+        meanwhile)."""
+        try:
+            self.drain()
+        finally:
+            self.writer.close()
         total = sum(self.counts.values())
         summary = ", ".join(f"{t} {n}" for t, n in self.counts.items()) or "no topic appeared"
         print(f"record: wrote {total} messages to {self.out} ({summary})", file=sys.stderr, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rclpy.utilities import remove_ros_args
-
-    argv = list(sys.argv if argv is None else argv)
-    opts = build_parser().parse_args(remove_ros_args(argv)[1:])
+    own, ros = signals.split_ros_args(sys.argv if argv is None else argv)
+    opts = build_parser().parse_args(own[1:])
     if opts.out.exists():
         print(f"record: error: {BagError(f'output {opts.out} already exists; expected a new path')}", file=sys.stderr)
         return 2
     return signals.run(
-        lambda stop: Recorder(opts.out, opts.topics, opts.storage, stop), argv, on_shutdown=Recorder.close
+        lambda stop: Recorder(opts.out, opts.topics, opts.storage, stop), ros, on_shutdown=Recorder.close
     )
 
 

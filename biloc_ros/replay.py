@@ -98,9 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1.0)")
     p.add_argument("--loop", action="store_true", help="start over after the last bag until stopped")
     p.add_argument("--topics", nargs="+", metavar="T", help="play only these topics (default: all)")
-    p.add_argument(
-        "--remap", action="append", type=_parse_remap, default=[], metavar="OLD:=NEW", help="rename a topic"
-    )
+    p.add_argument("--remap", action="append", type=_parse_remap, default=[], metavar="OLD:=NEW", help="rename a topic")
     p.add_argument("--clock", action="store_true", help="publish /clock from the bag time (for use_sim_time)")
     p.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds of each bag")
     p.add_argument("--duration", type=float, default=None, metavar="D", help="play at most D seconds of each bag")
@@ -146,7 +144,8 @@ def make_plan(opts: argparse.Namespace) -> Plan:
             qos: dict[str, list[Any]] = {}
             for c in reader.connections:
                 qos.setdefault(c.topic, []).extend(getattr(c.ext, "offered_qos_profiles", None) or [])
-            per_bag.append((path, bool(reader.is2), topics, qos, reader.start_time, reader.end_time))
+            # rosbags' end_time is one nanosecond after the last message: keep the window inclusive of that message
+            per_bag.append((path, bool(reader.is2), topics, qos, reader.start_time, reader.end_time - 1))
         finally:
             reader.close()
     have = sorted({t for _p, _r, topics, _q, _s, _e in per_bag for t in topics})
@@ -333,10 +332,8 @@ class Replayer(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rclpy.utilities import remove_ros_args
-
-    argv = list(sys.argv if argv is None else argv)
-    opts = build_parser().parse_args(remove_ros_args(argv)[1:])
+    own, ros = signals.split_ros_args(sys.argv if argv is None else argv)
+    opts = build_parser().parse_args(own[1:])
     try:
         plan = make_plan(opts)
     except (BagError, TopicError) as err:
@@ -346,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"replay: warning: {line}", file=sys.stderr, flush=True)
     plan.warnings.clear()
     rawmsg.use_shm_profile_by_default()
-    return signals.run(lambda stop: Replayer(opts, plan, stop), argv, on_shutdown=Replayer.close)
+    return signals.run(lambda stop: Replayer(opts, plan, stop), ros, on_shutdown=Replayer.close)
 
 
 if __name__ == "__main__":

@@ -13,8 +13,9 @@ context is not valid" (measured: ros-pip-facts section 6). The pattern measured 
 Usage, in an executable's ``main``::
 
     def main(argv: list[str] | None = None) -> int:
-        opts = parse_args(rclpy.utilities.remove_ros_args(argv or sys.argv)[1:])   # own flags; exit 2 on bad ones
-        return signals.run(lambda stop: MyNode(opts, stop), argv, on_shutdown=MyNode.close)
+        own, ros = signals.split_ros_args(sys.argv if argv is None else argv)
+        opts = build_parser().parse_args(own[1:])   # the executable's own flags; argparse exits 2 on bad ones
+        return signals.run(lambda stop: MyNode(opts, stop), ros, on_shutdown=MyNode.close)
 
 ``node_factory`` receives the :class:`Stop` handle: a worker thread of the node calls ``stop.request(code)`` when the
 executable's work is done (the replayer at the end of its bags) or has failed, and the loop ends within 0.1 s. A second
@@ -64,6 +65,32 @@ class Stop:
         if not self._event.is_set():
             self.signal = signum
         self.request(0)
+
+
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Split a command line into the executable's own arguments and rcl's.
+
+    rcl's arguments are the ``--ros-args ...`` sections (each ends at ``--`` or at the end of argv). Returns
+    ``(own, ros)``, both starting with ``argv[0]``: ``own`` is everything outside those sections, for argparse;
+    ``ros`` is ``argv[0]`` plus the sections, for ``rclpy.init``. Unlike ``rclpy.utilities.remove_ros_args``, this
+    leaves an own argument that looks like rcl's deprecated bare remap rule (``replay --remap /a:=/b``) to the
+    executable, and it never reaches rcl (which would apply it as a remap of the node's own topics).
+    """
+    argv = list(argv)
+    own, ros = argv[:1], argv[:1]
+    inside = False
+    for arg in argv[1:]:
+        if arg == "--ros-args":
+            inside = True
+            ros.append(arg)
+        elif inside and arg == "--":
+            inside = False
+            ros.append(arg)
+        elif inside:
+            ros.append(arg)
+        else:
+            own.append(arg)
+    return own, ros
 
 
 def _prog() -> str:

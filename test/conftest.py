@@ -51,3 +51,34 @@ REAL_BAGS = [VLP32C, *OUSTER.values()]
 @pytest.fixture(scope="session")
 def real_bags() -> list[Path]:
     return REAL_BAGS
+
+
+# -- ROS integration (test/ros_harness.py) ---------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def ros_prefix(tmp_path_factory):
+    """The package colcon-built once per run into a temporary prefix (a ``ros_harness.RosPrefix``): ``.env`` for
+    child processes, ``.executable(name)`` resolved as ``ros2 run biloc_ros name``. Also sets the DDS environment
+    (own ROS_DOMAIN_ID, localhost discovery, the large-SHM profile) in os.environ before any rclpy.init."""
+    from ros_harness import build_package, configure_dds_env
+
+    configure_dds_env()
+    return build_package(tmp_path_factory.mktemp("colcon"))
+
+
+@pytest.fixture
+def ros_client(ros_prefix):
+    """A ``ros_harness.RosClient`` (own rclpy Context, node, executor) for one test, shut down after it."""
+    from ros_harness import RosClient
+
+    client = RosClient()
+    yield client
+    client.close()
+
+
+@pytest.fixture(scope="session")
+def tf2_msgs_env(tmp_path_factory):
+    """The tf2_msgs stand-in built once per run (a ``ros_harness.Tf2Msgs``; ``.with_env(env)`` makes a child
+    process import it). On a real ROS install it is the real package and nothing is built."""
+    from ros_harness import build_tf2_msgs
+
+    return build_tf2_msgs(tmp_path_factory.mktemp("tf2_ws"))
