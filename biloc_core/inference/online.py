@@ -4,8 +4,8 @@
 
 1. the stamp rule: a duplicate stamp, or one older than the newest by less than ``max_gap_s``, is dropped
    (``duplicate_stamp`` / ``out_of_order``); a larger jump back (a bag loop, a restarted /clock) or a forward gap
-   beyond ``max_gap_s`` resets the stream: that scan is not answered (``reset_backwards`` / ``reset_gap``) and
-   becomes the first frame of the new stream;
+   beyond ``max_gap_s`` resets the stream: that scan becomes the first frame of a new stream (its window clamps to
+   it, as at a recording's start offline) and its estimate says so (``Estimate.reset``: ``"backwards"`` / ``"gap"``);
 2. the sensor check over the first clouds: the fields the projection needs, the ring count and the per-ring median
    elevations against the model's (``SENSOR_TOLERANCE_DEG``); a mismatch is sticky (``sensor_mismatch``);
 3. projection with the model's settings, rounded to ``image_dtype``, and ONE encoding per scan into a small ring of
@@ -23,6 +23,7 @@ that the window has no holes, and decodes only the newest.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import os
@@ -55,8 +56,6 @@ class DropReason(str, enum.Enum):
 
     DUPLICATE_STAMP = "duplicate_stamp"
     OUT_OF_ORDER = "out_of_order"
-    RESET_BACKWARDS = "reset_backwards"
-    RESET_GAP = "reset_gap"
     SENSOR_MISMATCH = "sensor_mismatch"
     TOO_FEW_POINTS = "too_few_points"
     WINDOW_INCOMPLETE = "window_incomplete"
@@ -89,6 +88,7 @@ class Estimate:
         window_stamps_ns: (3,) stamps of the window's frames, oldest first.
         spread_m: RMS distance of the hypotheses from their mean; ambiguous: spread_m > ambiguity_threshold_m.
         times_s: seconds spent per stage of this scan: "project", "encode", "decode" (decode includes the stats).
+        reset: "" normally; "backwards" / "gap" when this scan's stamp reset the stream (it starts the new one).
     """
 
     stamp_ns: int
@@ -101,6 +101,7 @@ class Estimate:
     spread_m: float
     ambiguous: bool
     times_s: dict[str, float] = field(default_factory=dict)
+    reset: str = ""
 
 
 @dataclass
@@ -144,6 +145,7 @@ class OnlineLocalizer:
         self._stream_start: int | None = None
         self._checked = 0
         self._mismatch: str | None = None
+        self.resets: collections.Counter[str] = collections.Counter()  # stream resets by cause ("backwards", "gap")
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, settings: LocalizerSettings | None = None) -> OnlineLocalizer:
@@ -189,9 +191,9 @@ class OnlineLocalizer:
             if d < 0 and -d <= self.max_gap_ns:
                 return NoEstimate(stamp_ns, DropReason.OUT_OF_ORDER, f"{-d * 1e-9:.3f} s older than the newest scan")
             if d < 0:
-                reset_reason = DropReason.RESET_BACKWARDS
+                reset_reason = "backwards"
             elif d > self.max_gap_ns:
-                reset_reason = DropReason.RESET_GAP
+                reset_reason = "gap"
         if self._mismatch is None and self._checked < SENSOR_CHECK_CLOUDS:
             self._mismatch = _sensor_mismatch(cloud, self.projection, self.sensor)
             self._checked += 1
@@ -213,13 +215,12 @@ class OnlineLocalizer:
         times["project"], times["encode"] = t1 - t0, t2 - t1
         if reset_reason is not None:
             self.reset()
+            self.resets[reset_reason] += 1
         self._append(stamp_ns, feature)
-        if reset_reason is not None:
-            gap = (stamp_ns - newest) * 1e-9 if newest is not None else 0.0
-            return NoEstimate(stamp_ns, reset_reason, f"stamp jumped {gap:+.3f} s: window reset")
         if not decode:
             return NoEstimate(stamp_ns, DropReason.SUPERSEDED, "encoded; a newer scan was decoded instead")
-        return self._estimate(times)
+        out = self._estimate(times)
+        return dataclasses.replace(out, reset=reset_reason) if reset_reason and isinstance(out, Estimate) else out
 
     def _append(self, stamp_ns: int, feature: torch.Tensor) -> None:
         if self._stream_start is None:
