@@ -49,6 +49,7 @@ from biloc_core.retrieval import ScanContextConfig, ScanContextIndex
 CHI2_3DOF = (0.198748, 0.738536)
 CHI2_2DOF = (1.0 - math.exp(-0.5), 1.0 - math.exp(-2.0))
 STAT_KEYS = ("mean_t_m", "mean_r_deg", "median_t_m", "median_r_deg")
+PERIOD_TOLERANCE = 0.1  # relative difference of a recording's scan period from the model's that is reported
 
 
 # --- per-frame predictions ------------------------------------------------------------------------------------
@@ -465,7 +466,12 @@ def evaluate_model(
 
     preds: list[Predictions] = []
     for b, part in enumerate(cache.bags):
-        windows, _ = window_indices(cache, [b])
+        if abs(part.scan_period_s - info.scan_period_s) > PERIOD_TOLERANCE * info.scan_period_s:
+            say(
+                f"{part.name}: scan period {part.scan_period_s:.3f} s, the model's is {info.scan_period_s:.3f} s: "
+                "windows pick frames by the model's period, so they hold other frames than in training"
+            )
+        windows, _ = window_indices(cache, [b], period_s=info.scan_period_s)
         if windows.shape[0] == 0:
             continue
         say(f"{part.name}: encoding {len(part)} frames, decoding {windows.shape[0]} windows (K={k}, {steps} steps)")

@@ -40,12 +40,18 @@ def window_offsets(
     return select_window(stamps, stamps, period_s, strides=strides)
 
 
-def window_indices(cache: FrameCache, bags: Sequence[int] | None = None) -> tuple[np.ndarray, int]:
-    """Valid windows of the cache's bags (default all) as (M, 3) GLOBAL frame indices, and the invalid count."""
+def window_indices(
+    cache: FrameCache, bags: Sequence[int] | None = None, period_s: float | None = None
+) -> tuple[np.ndarray, int]:
+    """Valid windows of the cache's bags (default all) as (M, 3) GLOBAL frame indices, and the invalid count.
+
+    ``period_s``: the P of the window rule; default each bag's own nominal period (training). Evaluation passes the
+    model's period, so that a model sees windows spanning the times it was trained on, as the online pipeline does.
+    """
     out, invalid = [], 0
     for b in range(len(cache.bags)) if bags is None else bags:
         part = cache.bags[b]
-        idx, valid = window_offsets(part.stamps_ns, part.scan_period_s)
+        idx, valid = window_offsets(part.stamps_ns, part.scan_period_s if period_s is None else period_s)
         out.append(idx[valid] + cache.offsets[b])
         invalid += int((~valid).sum())
     return (np.concatenate(out) if out else np.zeros((0, 3), np.int64)), invalid

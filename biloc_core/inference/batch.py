@@ -15,13 +15,17 @@ from biloc_core.window_rule import WINDOW
 
 
 def hypothesis_noise(seed: int, stamps_ns: Sequence[int] | np.ndarray, k: int) -> torch.Tensor:
-    """x_T of the windows whose newest frames have ``stamps_ns``: (B, K, 3, 6) float32 ~ N(0, I), window b drawn
-    from ``torch.Generator().manual_seed(mix_seed(seed, stamps_ns[b]))`` as ``randn(K, 3, 6)``."""
+    """x_T of the windows whose newest frames have ``stamps_ns``: (B, K, 3, 6) float32 ~ N(0, I).
+
+    Window b's generator is ``torch.Generator().manual_seed(mix_seed(seed, stamps_ns[b]))``; hypothesis j is its
+    (j+1)-th ``randn(3, 6)`` draw, so the first hypotheses do not depend on K: hypothesis 0 of any K is the K = 1
+    answer (one ``randn(K, 3, 6)`` would not give that: torch fills large tensors in vectorised blocks)."""
     stamps = np.asarray(stamps_ns, np.int64).reshape(-1)
     out = torch.empty((stamps.shape[0], int(k), WINDOW, POSE_DIM))
     for b, s in enumerate(stamps.tolist()):
         g = torch.Generator().manual_seed(mix_seed(int(seed), int(s)))
-        out[b] = torch.randn((int(k), WINDOW, POSE_DIM), generator=g)
+        for j in range(int(k)):
+            out[b, j] = torch.randn((WINDOW, POSE_DIM), generator=g)
     return out
 
 
