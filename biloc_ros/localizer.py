@@ -397,6 +397,11 @@ class LocalizerNode(LifecycleNode):
         if isinstance(result, NoEstimate):
             self._drop_estimate(result)
             return
+        if result.reset:
+            self._warn(
+                f"reset/{result.reset}",
+                f"scan at {stamp_ns * 1e-9:.3f} s: the stamps jumped ({result.reset}), the window starts anew",
+            )
         self._publish(result)
         self.stats.on_localized((time.monotonic() - scan.recv_mono) * 1e3, result.spread_m, result.ambiguous)
 
@@ -556,6 +561,8 @@ class LocalizerNode(LifecycleNode):
                     "extrinsic source": self._extrinsic_from or "(no cloud yet)",
                     "stamp convention (model)": loc.info.stamp_convention,
                     "stamp convention (clouds)": (self._stamps.measured if self._stamps else None) or "unknown",
+                    "stream resets backwards": str(loc.resets.get("backwards", 0)),
+                    "stream resets gap": str(loc.resets.get("gap", 0)),
                 }
             )
         values["cloud topic"] = self.cloud_topic
@@ -563,7 +570,7 @@ class LocalizerNode(LifecycleNode):
         values["tf output"] = (
             "off" if "tf" not in self._pubs else (self.opts.tf_mode if self.opts is not None else "off")
         )
-        name = f"{self.get_name()}: localization"
+        name = f"{self.get_fully_qualified_name()}: localization"
         self._diag_pub.publish(diagnostic_array(self.get_clock().now().to_msg(), name, self.model_path, status, values))
 
 
