@@ -48,7 +48,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
         (f"share/{PACKAGE}/models", sorted(glob("biloc_core/default_model/*.safetensors"))),
     ],
     python_requires=">=3.10",
@@ -60,6 +60,9 @@ setup(
     entry_points={
         "console_scripts": [
             "biloc = biloc_core.cli:main",
+            "replay = biloc_ros.replay:main",
+            "record = biloc_ros.record:main",
+            "localizer = biloc_ros.localizer:main",
         ],
     },
 )
