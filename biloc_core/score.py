@@ -619,20 +619,31 @@ def write_outputs(score: Score, out_dir: str | os.PathLike, nees_rows: dict[str,
     p = score.predictions
     p.save_npz(out / "predictions" / f"{p.name}.npz")
     p.save_csv(out / "predictions" / f"{p.name}.csv")
-    _estimates_csv(score, out / "predictions" / f"{p.name}_estimates.csv", nees_rows or {})
+    write_estimates_csv(
+        out / "predictions" / f"{p.name}_estimates.csv", score.published, p.extra.get("covariance"), nees_rows
+    )
     write_json(out / "results.json", {"info": score.info, "rows": score.rows, "calibration": score.calibration})
     (out / "results.md").write_text(results_markdown(score), encoding="utf-8")
 
 
-def _estimates_csv(score: Score, path: Path, nees_rows: dict[str, np.ndarray]) -> None:
-    """Per stamp: the published pose, its errors, its covariance diagonal and NEES per block."""
-    p = score.published
+def write_estimates_csv(
+    path: str | os.PathLike,
+    published: Predictions,
+    covariance: np.ndarray | None = None,
+    nees_rows: dict[str, np.ndarray] | None = None,
+) -> None:
+    """Per stamp: the published pose (hypothesis 0 of ``published``), its errors against ``published``'s truth (NaN
+    without one), the covariance diagonal (var_x .. var_rz, m^2 and rad^2, when ``covariance`` (N, 6, 6) is given)
+    and NEES per block of :data:`~biloc_core.consistency.BLOCKS` (when ``nees_rows`` is given)."""
+    p = published
     te, re = pose_errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
-    cov = score.predictions.extra.get("covariance")
+    nees_rows = nees_rows or {}
     cols = ["frame", "stamp_ns", "tx_hat", "ty_hat", "tz_hat", "qw_hat", "qx_hat", "qy_hat", "qz_hat"]
     cols += ["err_t_m", "err_r_deg"]
-    if cov is not None:
-        cols += ["var_x", "var_y", "var_z", "var_rx", "var_ry", "var_rz"] + [f"nees_{b}" for b in BLOCKS]
+    if covariance is not None:
+        cols += ["var_x", "var_y", "var_z", "var_rx", "var_ry", "var_rz"]
+    if nees_rows:
+        cols += [f"nees_{b}" for b in BLOCKS]
     with open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
@@ -640,8 +651,9 @@ def _estimates_csv(score: Score, path: Path, nees_rows: dict[str, np.ndarray]) -
             row: list[object] = [int(p.frame[i]), int(p.stamp_ns[i])]
             row += [f"{v:.6f}" for v in p.t_pred[i]] + [f"{v:.9f}" for v in p.q_pred[i]]
             row += [f"{te[i]:.6f}", f"{re[i]:.6f}"]
-            if cov is not None:
-                row += [f"{v:.9g}" for v in np.diagonal(cov[i])]
+            if covariance is not None:
+                row += [f"{v:.9g}" for v in np.diagonal(covariance[i])]
+            if nees_rows:
                 row += [f"{nees_rows[b][i]:.6f}" if b in nees_rows else "nan" for b in BLOCKS]
             w.writerow(row)
 

@@ -17,6 +17,7 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("complexity", "complexity", "params, OPs and memory of every model preset (BiLoc Table 1 protocol)"),
     ("train", "train", "train a teacher or student localizer from bags (a recipe in config/)"),
     ("evaluate", "evaluate", "per-sequence errors, baselines, calibration, plots and predictions of a model"),
+    ("localize", "localize", "the node's pipeline over recorded bags: /pose + /pose_hypotheses bag, predictions"),
     ("score", "score", "errors and covariance calibration of recorded pose estimates against a bag's ground truth"),
     ("bench", "bench", "time the packed 1-bit kernels against torch fp32 / bf16 on a preset's binary layers"),
     ("export", "export", "packed deploy model of a trained localizer (binary layers as bits for the C kernels)"),
@@ -31,6 +32,7 @@ examples:
   biloc convert nclt --root /data/nclt --split train --split test --out data/nclt-bags
   biloc train --config config/simtown.yaml --out runs/teacher
   biloc evaluate --model runs/teacher --bags data/tiny/test_00 --out eval/teacher
+  biloc localize --model biloc.deploy.safetensors --bags data/tiny/test_00 --out loc/test_00
   biloc score --estimates rec/pose_bag --truth data/tiny/test_00 --out score/test_00   # recorded /pose vs truth
   biloc export --checkpoint runs/biloc --out biloc.deploy.safetensors # packed deploy model
   biloc complexity --json                                # Table 1: params, OPs, memory per preset

@@ -9,11 +9,47 @@
   the same noise contract.
 """
 
-from biloc_core.inference.batch import decode_windows, encode_frames, hypothesis_noise
-from biloc_core.inference.hypotheses import FLOOR_M2, FLOOR_RAD2, hypothesis_stats, pose_error_vector, spread_m
-from biloc_core.inference.loader import file_format, kernel_path, load_localizer, resolve_checkpoint
-from biloc_core.inference.online import DropReason, Estimate, NoEstimate, OnlineLocalizer
-from biloc_core.inference.settings import LocalizerSettings, SettingSpec, setting_specs
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# name -> submodule; imported on first use (PEP 562), so that ``settings`` (the CLI's and the node's parameter schema)
+# loads without torch: ``biloc --help`` builds every subcommand's flags, ``biloc localize``'s from setting_specs()
+_SUBMODULE = {
+    "decode_windows": "batch",
+    "encode_frames": "batch",
+    "hypothesis_noise": "batch",
+    "FLOOR_M2": "hypotheses",
+    "FLOOR_RAD2": "hypotheses",
+    "hypothesis_stats": "hypotheses",
+    "pose_error_vector": "hypotheses",
+    "spread_m": "hypotheses",
+    "file_format": "loader",
+    "kernel_path": "loader",
+    "load_localizer": "loader",
+    "resolve_checkpoint": "loader",
+    "DropReason": "online",
+    "Estimate": "online",
+    "NoEstimate": "online",
+    "OnlineLocalizer": "online",
+    "LocalizerSettings": "settings",
+    "SettingSpec": "settings",
+    "setting_specs": "settings",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _SUBMODULE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_SUBMODULE[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + list(_SUBMODULE))
+
 
 __all__ = [
     "FLOOR_M2",
