@@ -169,3 +169,31 @@ def _xyz_fields(xyz: np.ndarray):
 
     fields, step, data = encode_xyzirt(xyz, None, None, None)
     return fields, step, data, True
+
+
+def test_drops_are_counted_by_reason(drive: Path, tmp_path: Path, capsys) -> None:
+    """Every scan under min_valid_points: no estimate, the reason counted in summary.json and printed; K = 1 warns."""
+    out = tmp_path / "drops"
+    argv = ["localize", "--model", str(MODEL), "--bags", str(drive), "--out", str(out), "--no-progress"]
+    assert main([*argv, "--min-valid-points", "100000", "--hypotheses", "1"]) == 0
+    printed = capsys.readouterr()
+    assert f"no estimate for {N_SCANS} scan(s): too_few_points {N_SCANS}" in printed.out
+    assert "warning: hypotheses = 1" in printed.err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["dropped"] == {"too_few_points": N_SCANS}
+    assert summary["bags"][0] == {
+        "name": "test_00",
+        "path": str(drive),
+        "cloud_topic": "/velodyne_points",
+        "clouds": N_SCANS,
+        "estimates": 0,
+        "dropped": {"too_few_points": N_SCANS},
+    }
+    assert not (out / "predictions" / "test_00.npz").exists()
+    assert messages_in(out / "estimates") == 0
+
+
+def messages_in(path: Path) -> int:
+    """Messages in the estimates bag (0: the bag exists, with no /pose)."""
+    with open_bag(path) as reader:
+        return sum(c.msgcount for c in reader.connections)
