@@ -34,17 +34,16 @@ import numpy as np
 
 from biloc_core.bags import messages as m
 from biloc_core.bags.messages import POINTCLOUD2, stamp_to_ns
-from biloc_core.bags.reader import default_cloud_topic, iter_messages, open_bag
+from biloc_core.bags.reader import bag_name, default_cloud_topic, iter_messages, open_bag
 from biloc_core.bags.writer import BagWriter
 from biloc_core.data.cache import CacheSettings
 from biloc_core.errors import BagError, ConfigError, TopicError
 from biloc_core.evaluate import Predictions, write_json
 from biloc_core.inference import DropReason, Estimate, LocalizerSettings, NoEstimate, OnlineLocalizer
 from biloc_core.pointcloud import decode_message
+from biloc_core.score import DEFAULT_TOPIC as POSE_TOPIC
+from biloc_core.score import HYPOTHESES_TOPIC, read_truth, write_estimates_csv
 
-POSE_TOPIC = "/pose"
-HYPOTHESES_TOPIC = "/pose_hypotheses"
-POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 ESTIMATES_BAG = "estimates"
 
 
@@ -104,8 +103,6 @@ def _clouds_in_stamp_order(reader: Any, topic: str, stamps: np.ndarray):
 
 def _truth_at(path: str | os.PathLike, stamps_ns: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
     """The bag's ground truth interpolated to ``stamps_ns`` ((N, 3), (N, 4)); NaN where it has none."""
-    from biloc_core.score import read_truth
-
     n = stamps_ns.shape[0]
     t, q = np.full((n, 3), np.nan), np.full((n, 4), np.nan)
     try:
@@ -140,11 +137,6 @@ def _predictions(res: BagResult, frame_of: dict[int, int], truth_gap_s: float) -
             "window_stamps_ns": np.stack([e.window_stamps_ns for e in est]),
         },
     )
-
-
-def _bag_name(path: str | os.PathLike) -> str:
-    p = Path(path)
-    return p.name if p.is_dir() else p.stem
 
 
 def localize_bags(
@@ -198,7 +190,7 @@ def localize_bags(
         plans.append((path, topic, stamps))
     with BagWriter(bag_out, storage=storage) as writer:
         for path, topic, stamps in plans:
-            name = _bag_name(path)
+            name = bag_name(path)
             res = BagResult(name, os.fspath(path), topic, int(stamps.size))
             loc.reset()
             if on_bag:
@@ -231,22 +223,13 @@ def localize_bags(
 
 
 def _write_estimate(writer: BagWriter, e: Estimate, frame: str) -> None:
-    types = m.typestore().types
-    header = m.make_header(e.stamp_ns, frame)
-    msg = types[m.POSE_COV_STAMPED](
-        header=header,
-        pose=types["geometry_msgs/msg/PoseWithCovariance"](
-            pose=m.make_pose(e.t, e.q), covariance=np.asarray(e.covariance, np.float64).reshape(36)
-        ),
+    writer.write_raw(
+        POSE_TOPIC, m.POSE_COV_STAMPED, e.stamp_ns, m.make_pose_cov_stamped(e.stamp_ns, frame, e.t, e.q, e.covariance)
     )
-    writer.write_raw(POSE_TOPIC, m.POSE_COV_STAMPED, e.stamp_ns, msg)
-    arr = types[POSE_ARRAY](header=header, poses=[m.make_pose(t, q) for t, q in zip(e.t_hyp, e.q_hyp, strict=True)])
-    writer.write_raw(HYPOTHESES_TOPIC, POSE_ARRAY, e.stamp_ns, arr)
+    writer.write_raw(HYPOTHESES_TOPIC, m.POSE_ARRAY, e.stamp_ns, m.make_pose_array(e.stamp_ns, frame, e.t_hyp, e.q_hyp))
 
 
 def _save(p: Predictions, folder: Path) -> None:
-    from biloc_core.score import write_estimates_csv
-
     p.save_npz(folder / f"{p.name}.npz")
     p.save_csv(folder / f"{p.name}.csv")
     published = Predictions(

@@ -41,6 +41,7 @@ import numpy as np
 from biloc_core.bags.messages import (
     ODOMETRY,
     POINTCLOUD2,
+    POSE_ARRAY,
     POSE_COV_STAMPED,
     POSE_TYPES,
     TF_MESSAGE,
@@ -48,6 +49,7 @@ from biloc_core.bags.messages import (
 )
 from biloc_core.bags.poses import PoseTrack, default_pose_topic, read_pose_track
 from biloc_core.bags.reader import (
+    bag_name,
     connections_for,
     default_cloud_topic,
     describe_topics,
@@ -72,7 +74,6 @@ from biloc_core.inference.hypotheses import pose_error_vector
 from biloc_core.pointcloud import decode_message
 from biloc_core.retrieval import ScanContextConfig, ScanContextIndex, scan_context
 
-POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 DEFAULT_TOPIC = "/pose"
 HYPOTHESES_TOPIC = "/pose_hypotheses"
 
@@ -462,11 +463,6 @@ def _rename_rows(rows: dict[str, dict]) -> dict[str, dict]:
     return out
 
 
-def _bag_name(path: str | os.PathLike) -> str:
-    p = Path(path)
-    return p.name if p.is_dir() else p.stem
-
-
 def score_estimates(
     estimates: str | os.PathLike,
     truth: str | os.PathLike,
@@ -522,7 +518,7 @@ def score_estimates(
     est = est.select(valid)
     t_gt, q_gt = t_gt[valid], q_gt[valid]
     n = len(est)
-    name = _bag_name(truth)
+    name = bag_name(truth)
 
     if est.t_hyp is not None and est.q_hyp is not None:
         t_hyp, q_hyp = est.t_hyp, est.q_hyp

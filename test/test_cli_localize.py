@@ -197,3 +197,12 @@ def messages_in(path: Path) -> int:
     """Messages in the estimates bag (0: the bag exists, with no /pose)."""
     with open_bag(path) as reader:
         return sum(c.msgcount for c in reader.connections)
+
+
+def test_bag_name_of_a_directory_its_storage_file_and_a_ros1_file(tmp_path: Path) -> None:
+    from biloc_core.bags.reader import bag_name
+
+    write_drive(tmp_path / "drive_a", 1)
+    (storage,) = [p for p in (tmp_path / "drive_a").iterdir() if p.suffix == ".db3"]
+    assert bag_name(tmp_path / "drive_a") == bag_name(storage) == "drive_a"
+    assert bag_name(tmp_path / "2012-01-08.bag") == "2012-01-08"

@@ -46,21 +46,6 @@ def offset(t: np.ndarray, q: np.ndarray, e_t: np.ndarray, e_r: np.ndarray) -> tu
     return t - e_t, quat_mul(quat_exp(-np.asarray(e_r) / 2.0), q)
 
 
-def pose_cov_msg(stamp_ns: int, t: np.ndarray, q: np.ndarray, cov: np.ndarray, frame: str = "map"):
-    types = m.typestore().types
-    return types[m.POSE_COV_STAMPED](
-        header=m.make_header(stamp_ns, frame),
-        pose=types["geometry_msgs/msg/PoseWithCovariance"](pose=m.make_pose(t, q), covariance=cov.reshape(36)),
-    )
-
-
-def pose_array_msg(stamp_ns: int, poses: list[tuple[np.ndarray, np.ndarray]], frame: str = "map"):
-    types = m.typestore().types
-    return types["geometry_msgs/msg/PoseArray"](
-        header=m.make_header(stamp_ns, frame), poses=[m.make_pose(t, q) for t, q in poses]
-    )
-
-
 def write_estimates(
     path: Path, ks: list[int], extra: list[tuple[int, np.ndarray]] = (), frame: str = "map", storage: str = "sqlite3"
 ) -> None:
@@ -73,9 +58,10 @@ def write_estimates(
         for stamp, ts, e_t, e_r in items:
             t, q = truth_pose(ts)
             te, qe = offset(t, q, e_t, e_r)
-            w.write_raw("/pose", m.POSE_COV_STAMPED, stamp, pose_cov_msg(stamp, te, qe, cov, frame))
+            w.write_raw("/pose", m.POSE_COV_STAMPED, stamp, m.make_pose_cov_stamped(stamp, frame, te, qe, cov))
             hyps = [offset(t, q, HYP0_T, HYP0_R), (t + [2.0, 0, 0], q), (t - [2.0, 0, 0], q)]
-            w.write_raw("/pose_hypotheses", "geometry_msgs/msg/PoseArray", stamp, pose_array_msg(stamp, hyps, frame))
+            ht, hq = np.stack([h[0] for h in hyps]), np.stack([h[1] for h in hyps])
+            w.write_raw("/pose_hypotheses", m.POSE_ARRAY, stamp, m.make_pose_array(stamp, frame, ht, hq))
 
 
 @pytest.fixture

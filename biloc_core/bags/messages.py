@@ -17,6 +17,7 @@ POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
+POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 POSE_TYPES = (ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED, TF_MESSAGE)
 
@@ -93,6 +94,25 @@ def make_odometry(
             twist=types["geometry_msgs/msg/Twist"](linear=_vector3(linear), angular=_vector3(angular)),
             covariance=np.zeros(36),
         ),
+    )
+
+
+def make_pose_cov_stamped(stamp_ns: int, frame_id: str, t: np.ndarray, q: np.ndarray, covariance: np.ndarray) -> Any:
+    """geometry_msgs/PoseWithCovarianceStamped: pose t (3,) m, q (w, x, y, z) in ``frame_id``; covariance (6, 6)
+    in ROS's convention (x, y, z, rotation about the frame's fixed X, Y, Z; m^2, rad^2), written row-major."""
+    types = typestore().types
+    return types[POSE_COV_STAMPED](
+        header=make_header(stamp_ns, frame_id),
+        pose=types["geometry_msgs/msg/PoseWithCovariance"](
+            pose=make_pose(t, q), covariance=as_f64(covariance).reshape(36)
+        ),
+    )
+
+
+def make_pose_array(stamp_ns: int, frame_id: str, t: np.ndarray, q: np.ndarray) -> Any:
+    """geometry_msgs/PoseArray of K poses t (K, 3) m, q (K, 4) (w, x, y, z) in ``frame_id``."""
+    return typestore().types[POSE_ARRAY](
+        header=make_header(stamp_ns, frame_id), poses=[make_pose(ti, qi) for ti, qi in zip(t, q, strict=True)]
     )
 
 

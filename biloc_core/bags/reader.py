@@ -33,6 +33,15 @@ def _normalise_path(path: str | Path) -> Path:
     return p
 
 
+def bag_name(path: str | Path) -> str:
+    """A bag's sequence name: its directory's name (also for the .db3 / .mcap file inside one), or a ROS 1 bag
+    file's stem."""
+    p = Path(path)
+    if p.is_file() and p.suffix in (".db3", ".mcap") and (p.parent / "metadata.yaml").exists():
+        p = p.parent
+    return p.name if p.is_dir() else p.stem
+
+
 @contextmanager
 def open_bag(path: str | Path) -> Iterator[Any]:
     """An open rosbags AnyReader over one bag."""
