@@ -74,8 +74,9 @@ def test_latency_from_the_last_status_that_states_it(tmp_path):
         bag,
         [
             [("latency_p50_ms", "40.0"), ("latency_p99_ms", "90.5")],
-            [("scans_received", "12")],  # no latency: skipped
+            [("scans received", "12")],  # no latency: skipped
             [("receive_to_publish_p50_s", "0.031"), ("receive_to_publish_p99_s", "0.062"), ("kernel_path", "avx2")],
+            [("latency p50 (ms)", "nan"), ("latency p99 (ms)", "nan")],  # no sample in the window: skipped
         ],
     )
     lat = latency_from_diagnostics(bag)
@@ -120,7 +121,7 @@ def test_write_demo_results_schema_and_files(tmp_path):
     pred.save_npz(score / "predictions" / "demo.npz")
     (score / "results.md").write_text("# Scores of `/pose`\n\n| Method | demo |\n", encoding="utf-8")
     rec = tmp_path / "rec"
-    _diagnostics_bag(rec, [[("latency_p50_ms", "12.5"), ("latency_p99_ms", "20.0")]])
+    _diagnostics_bag(rec, [[("latency p50 (ms)", "12.5"), ("latency p99 (ms)", "20.0")]])  # the node's keys
     out = tmp_path / "results"
     summary = write_demo_results(out, score, rec, "biloc-t-demo.deploy.safetensors", [("biloc score ...", 3.25)])
     on_disk = json.loads((out / "summary.json").read_text())
