@@ -12,9 +12,6 @@
 # students' losses (biloc_core.experiment.FP_TEACHER), batch 8 (the standard profile's), and the demo's bags: its
 # seven training drives and its validation drive. The held-out drives (demo, test_00, test_01) are never named here.
 # Paths are relative to this file. The teacher and the student share one frame cache (runs/demo_cache).
-# Epochs: the whole training had about an hour of CPU on the development machine's 2 cores, shared with other jobs
-# and run at nice 5 (~0.15 steps/s of 8 windows: ~10 min per epoch of 86 steps), so the teacher trains 2 epochs
-# and the student (scripts/train_demo_model.sh) as many as fit; docs/demo-model.md has the times.
 name: demo
 data:
   bags: [../data/demo/train_00, ../data/demo/train_01, ../data/demo/train_02, ../data/demo/train_03,
@@ -34,8 +31,8 @@ model:
   prediction: x0
 train:
   stage: teacher
-  epochs: 2                          # the budget: see below
-  warmup_epochs: 0.25                 # a quarter epoch (~22 steps) of the short budget
+  epochs: 20
+  warmup_epochs: 1
   batch_size: 8
   lr: 0.001
   weight_decay: 0.01
