@@ -1,5 +1,7 @@
 # BiLoc-ROS developer entry points.
 #   make test         - create .venv (Python 3.11, pinned deps), build the C extensions, run pytest
+#   make demo         - the same set-up, then the installed localizer with the default model on the sim-town demo
+#                       drive: results/demo/ (report.md, summary.json, plots; scripts/demo.py)
 #   make lint         - ruff
 #   make cross-tools  - Debian's aarch64 cross compiler and qemu-user for the kernels' aarch64 C tests (root; CI)
 #   make ctest[-aarch64] - the kernels' own C test program (native / aarch64 under qemu-user)
@@ -10,7 +12,7 @@ STAMP := $(VENV)/.biloc-installed
 NATIVE := $(VENV)/.biloc-native
 NATIVE_SRC := biloc_core/_projection.c biloc_core/binary/_attnquant.c $(wildcard biloc_core/kernels/*.c biloc_core/kernels/csrc/*.c biloc_core/kernels/csrc/*.h)
 
-.PHONY: venv test lint clean ctest ctest-aarch64 cross-tools
+.PHONY: venv test demo lint clean ctest ctest-aarch64 cross-tools
 
 venv: $(NATIVE)
 
@@ -29,6 +31,9 @@ $(NATIVE): $(STAMP) $(NATIVE_SRC)
 test: $(NATIVE)
 	$(PY) -m pytest -q
 
+demo: $(NATIVE)
+	$(PY) scripts/demo.py $(DEMO_ARGS)
+
 # C tests of the kernel core (native paths; aarch64 cross-build under qemu-user)
 ctest:
 	$(MAKE) -C biloc_core/kernels/csrc test
@@ -44,4 +49,4 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check biloc_core biloc_ros test
 
 clean:
-	rm -rf $(VENV) build install log *.egg-info
+	rm -rf $(VENV) build install log *.egg-info results/demo

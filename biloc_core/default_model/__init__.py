@@ -29,6 +29,11 @@ SHARE_SUBDIR = "models"
 #: The ROS package whose share directory holds them.
 ROS_PACKAGE = "biloc_ros"
 
+#: The recipe the default model was trained with (relative to the repository root), and the overrides of its student
+#: stage (scripts/train_demo_model.sh passes them as ``--set``; the teacher runs the recipe as it is).
+RECIPE = "config/demo.yaml"
+STUDENT_OVERRIDES = ("train.stage=student", "model.preset=biloc-t", "model.overrides={}", "aux.enabled=true")
+
 _KINDS = {"deploy": DEPLOY_FILE, "model": MODEL_FILE}
 
 
