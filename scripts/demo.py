@@ -1,6 +1,6 @@
 """``make demo``: the installed localizer with the shipped default model on the sim-town demo drive.
 
-    python scripts/demo.py [--rate R] [--out results/demo] [--data data/demo] [--keep-going]
+    python scripts/demo.py [--rate R] [--out results/demo] [--data data/demo] [--model FILE]
 
 Steps (each timed; a progress line while it runs):
 
@@ -8,7 +8,8 @@ Steps (each timed; a progress line while it runs):
    against, byte-identical to the default model's training data; skipped when DATA/splits.yaml exists);
 2. ``python -m colcon build --packages-select biloc_ros`` into build/ and install/ (incremental on later runs);
 3. start the INSTALLED ``localizer`` (install/biloc_ros/lib/biloc_ros/localizer, as ``ros2 run`` finds it) with an
-   empty ``model`` parameter (the package's default model, from share/biloc_ros/models) and ``use_sim_time``;
+   empty ``model`` parameter (the package's default model, from share/biloc_ros/models; ``--model`` passes another)
+   and ``use_sim_time``;
 4. start ``record`` of /pose, /pose_hypotheses and /diagnostics;
 5. ``replay --clock`` the demo drive into it at RATE;
 6. stop record and the node (SIGINT), ``biloc score`` the recording against the drive's ground truth with the
@@ -171,6 +172,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "results" / "demo", help="results folder")
     ap.add_argument("--data", type=Path, default=REPO / "data" / "demo", help="sim-town demo preset folder")
     ap.add_argument("--install", type=Path, default=REPO / "install", help="colcon install base")
+    ap.add_argument("--model", default="", help="model file for the node (default: empty, the package's default model)")
     args = ap.parse_args(argv)
 
     out, data = args.out.resolve(), args.data.resolve()
@@ -238,10 +240,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         progress.step("starting the installed localizer (default model)")
         t0 = time.monotonic()
-        node_cmd = [lib / "localizer", "--ros-args", "-p", "use_sim_time:=true", "-p", "model:="]
+        node_cmd = [lib / "localizer", "--ros-args", "-p", "use_sim_time:=true"]
+        node_cmd += ["-p", f"model:={args.model}"] if args.model else []  # empty: the package's default model
         node = Child("localizer", node_cmd, env, logs / "localizer.log")
         node.wait_for(["active: localizing"], START_TIMEOUT_S, progress)
-        timed("ros2 run biloc_ros localizer --ros-args -p use_sim_time:=true -p model:=", t0)
+        timed(shlex.join(["ros2", "run", PKG, "localizer", *map(str, node_cmd[1:])]), t0)
 
         progress.step("starting record " + " ".join(TOPICS))
         t0 = time.monotonic()
