@@ -238,7 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         env = ros_env(install)
         lib = install / PKG / "lib" / PKG
 
-        progress.step("starting the installed localizer (default model)")
+        progress.step(f"starting the installed localizer ({args.model or 'the default model'})")
         t0 = time.monotonic()
         node_cmd = [lib / "localizer", "--ros-args", "-p", "use_sim_time:=true"]
         node_cmd += ["-p", f"model:={args.model}"] if args.model else []  # empty: the package's default model
