@@ -50,6 +50,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
         (f"share/{PACKAGE}/models", sorted(glob("biloc_core/default_model/*.safetensors"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.xml"))),
     ],
     python_requires=">=3.10",
     zip_safe=False,
