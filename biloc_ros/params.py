@@ -160,12 +160,13 @@ def read_node_options(node: Any) -> NodeOptions:
     return NodeOptions(**{p.name: node.get_parameter(p.name).value for p in NODE_PARAMS})
 
 
-def yaml_defaults(node_name: str = "biloc_localizer") -> str:
+def yaml_defaults(node_name: str = "/**") -> str:
     """The text of ``config/localizer.yaml``: every parameter with its default and its description as a comment."""
     lines = [
         "# Parameters of the biloc_localizer node (ros2 run biloc_ros localizer --ros-args --params-file THIS).",
-        "# Written by biloc_ros.params.yaml_defaults(); every value here is the default.",
-        f"{node_name}:",
+        "# Written by biloc_ros.params.yaml_defaults(); every value here is the default. '/**' applies it to the",
+        "# node whatever its name or namespace (-r __node:=... / -r __ns:=...).",
+        f'"{node_name}":' if node_name.startswith("/") else f"{node_name}:",
         "  ros__parameters:",
     ]
 

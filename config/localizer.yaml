@@ -1,6 +1,7 @@
 # Parameters of the biloc_localizer node (ros2 run biloc_ros localizer --ros-args --params-file THIS).
-# Written by biloc_ros.params.yaml_defaults(); every value here is the default.
-biloc_localizer:
+# Written by biloc_ros.params.yaml_defaults(); every value here is the default. '/**' applies it to the
+# node whatever its name or namespace (-r __node:=... / -r __ns:=...).
+"/**":
   ros__parameters:
     # K diffusion samples decoded per scan as one batch; their spread is the pose covariance (K = 1 is allowed: the covariance is then only its floor) [1 .. 256]
     hypotheses: 8
@@ -48,4 +49,3 @@ biloc_localizer:
     max_cloud_points: 4000000
     # period of /diagnostics on the steady clock (s) [0.05 .. 3600.0]
     diagnostics_period_s: 1.0
-

@@ -106,8 +106,8 @@ def start_localizer(ros_prefix: Any, *ros_args: str, env: dict[str, str] | None 
     return Proc(cmd, env or ros_prefix.env)
 
 
-def params_file(path: Path, values: dict[str, Any], node: str = "biloc_localizer") -> Path:
-    """A ROS params YAML setting ``values`` for ``node``."""
+def params_file(path: Path, values: dict[str, Any], node: str = "/**") -> Path:
+    """A ROS params YAML setting ``values`` for ``node`` (default: any node, whatever its namespace)."""
     import yaml
 
     path.write_text(yaml.safe_dump({node: {"ros__parameters": values}}))

@@ -76,17 +76,6 @@ def test_poses_equal_the_pipeline_and_bad_input_is_dropped_and_counted(ros_prefi
         "global_frame": "world",
     }
     pfile = params_file(tmp_path / "params.yaml", values)
-    t0 = (time.time_ns() // S) * S
-    stamps = [t0 + k * PERIOD_NS for k in range(N_GOOD)]
-    good = [restamp(raw, st) for raw, st in zip(drive.clouds, stamps, strict=True)]
-    reset_after = 7
-    ref = OnlineLocalizer.from_file(DEPLOY, LocalizerSettings(hypotheses=4, seed=7, max_scan_age_s=5.0))
-    expected = []
-    for k, raw in enumerate(good):
-        if k == reset_after:
-            ref.reset()
-        expected.append(_pipeline_estimate(ref, raw))
-
     poses = ros_client.collect("/robot/pose", PoseCov)
     hyps = ros_client.collect("/robot/pose_hypotheses", PoseArray)
     diag = Diagnostics(ros_client, "/robot/biloc_localizer")
@@ -98,6 +87,10 @@ def test_poses_equal_the_pipeline_and_bad_input_is_dropped_and_counted(ros_prefi
         proc.wait_for(r"active: localizing clouds on /lidar/points")
         ros_client.wait_for_subscribers(pub)
         ros_client.wait_for_publishers("/robot/pose")
+        t0 = time.time_ns()  # stamps near now: max_scan_age_s 5 s is measured on the node's (wall) clock
+        stamps = [t0 + k * PERIOD_NS for k in range(N_GOOD)]
+        good = [restamp(raw, st) for raw, st in zip(drive.clouds, stamps, strict=True)]
+        reset_after = 7
         bad: list[tuple[str, bytes]] = []
         for k in range(1, N_GOOD):
             variants = bad_clouds(good[0], stamps[k - 1] + PERIOD_NS // 2)
@@ -113,7 +106,10 @@ def test_poses_equal_the_pipeline_and_bad_input_is_dropped_and_counted(ros_prefi
             if k > 0:
                 pub.publish(bad[k - 1][1])  # never answered: the next pose is the next good cloud's
             pub.publish(good[k])
-            ros_client.spin_until(lambda k=k: len(poses) > k and len(hyps) > k, what=f"the pose of scan {k}")
+            try:
+                ros_client.spin_until(lambda k=k: len(poses) > k and len(hyps) > k, what=f"the pose of scan {k}")
+            except AssertionError as err:
+                raise AssertionError(f"{err}\n{proc.tail()}") from None
         level, message, values = diag.wait(
             lambda lv, m, v: v.get("scans received") == str(2 * N_GOOD - 1) and v.get("scans in flight") == "0",
             what="every scan counted",
@@ -121,6 +117,12 @@ def test_poses_equal_the_pipeline_and_bad_input_is_dropped_and_counted(ros_prefi
         assert proc.stop(signal.SIGINT) == 0, proc.tail()
     assert "Traceback" not in proc.output
 
+    ref = OnlineLocalizer.from_file(DEPLOY, LocalizerSettings(hypotheses=4, seed=7, max_scan_age_s=5.0))
+    expected = []
+    for k, raw in enumerate(good):
+        if k == reset_after:
+            ref.reset()
+        expected.append(_pipeline_estimate(ref, raw))
     assert len(poses) == N_GOOD and len(hyps) == N_GOOD
     for (_, msg), (_, arr), est in zip(poses, hyps, expected, strict=True):
         _assert_pose_equals(msg, est, frame="world")
