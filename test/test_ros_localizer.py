@@ -198,7 +198,9 @@ def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags)
         diag.wait(lambda lv, m, v: lv == 2 and "does not exist" in m, what="ERROR after the failed configure")
         assert get_state(ros_client, node) == "unconfigured"
 
-        def run(bag: Path, sensor: str) -> tuple[int, str, dict[str, str]]:
+        def run(bag: Path, sensor: str, answered: bool) -> tuple[int, str, dict[str, str], int]:
+            """Configure with ``sensor``, publish the bag's clouds (one at a time, waiting for its pose, when
+            ``answered``); the report once all are counted, and the number of poses that came."""
             if get_state(ros_client, node) == "active":
                 assert change_state(ros_client, node, "deactivate")
                 assert change_state(ros_client, node, "cleanup")
@@ -208,8 +210,10 @@ def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags)
             ros_client.wait_for_subscribers(pub)
             before, mark = len(poses), diag.mark()
             clouds = bag_clouds(bag)
-            for raw in clouds:
+            for i, raw in enumerate(clouds):
                 pub.publish(raw)
+                if answered:
+                    ros_client.spin_until(lambda i=i: len(poses) > before + i, what=f"pose {i} of {bag.name}")
             return diag.wait(
                 lambda lv, m, v: v.get("scans received") == str(len(clouds)) and v.get("scans in flight") == "0",
                 what=f"{bag.name} processed",
@@ -217,13 +221,13 @@ def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags)
             ) + (len(poses) - before,)
 
         for bag in (vlp, ousters[0]):
-            level, message, values, n = run(bag, "")
+            level, message, values, n = run(bag, "", answered=False)
             assert level == 2 and message.startswith("sensor mismatch") and n == 0, (bag, message)
             assert values["dropped sensor_mismatch"] == values["scans received"]
         assert proc.output.count("the clouds do not fit the model's sensor") == 2  # one ERROR per configure
 
         for bag, sensor in ((vlp, "vlp32c"), *zip(ousters, ("os1_32_g", "os2_32_u0", "os0_32_u1"), strict=True)):
-            level, message, values, n = run(bag, sensor)
+            level, message, values, n = run(bag, sensor, answered=True)
             expected = 5 if bag == vlp else 1
             assert (level, message, n) == (0, "localizing", expected), (bag, message, values)
             assert values["ring mapping"] == sensor and values["model sensor"] == "hdl32e"
