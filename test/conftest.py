@@ -58,10 +58,11 @@ def real_bags() -> list[Path]:
 def ros_prefix(tmp_path_factory):
     """The package colcon-built once per run into a temporary prefix (a ``ros_harness.RosPrefix``): ``.env`` for
     child processes, ``.executable(name)`` resolved as ``ros2 run biloc_ros name``. Also sets the DDS environment
-    (own ROS_DOMAIN_ID, localhost discovery, the large-SHM profile) in os.environ before any rclpy.init."""
-    from ros_harness import build_package, configure_dds_env
+    (own ROS_DOMAIN_ID, localhost discovery, the shipped large-SHM profile limited to loopback) in os.environ
+    before any rclpy.init. Parallel pytest runs on one machine: set BILOC_TEST_DOMAIN_ID to a distinct id each."""
+    from ros_harness import build_package, configure_dds_env, loopback_shm_profile
 
-    configure_dds_env()
+    configure_dds_env(loopback_shm_profile(tmp_path_factory.mktemp("dds")))
     return build_package(tmp_path_factory.mktemp("colcon"))
 
 
@@ -76,9 +77,12 @@ def ros_client(ros_prefix):
 
 
 @pytest.fixture(scope="session")
-def tf2_msgs_env(tmp_path_factory):
-    """The tf2_msgs stand-in built once per run (a ``ros_harness.Tf2Msgs``; ``.with_env(env)`` makes a child
-    process import it). On a real ROS install it is the real package and nothing is built."""
+def tf2_msgs_env(ros_prefix, tmp_path_factory):
+    """The tf2_msgs stand-in built once per run (a ``ros_harness.Tf2Msgs``), already importable in the test process;
+    ``.with_env(ros_prefix.env)`` is the environment in which a child process imports it too (``ros_prefix.env``
+    itself stays without it). On a real ROS install it is the real package and nothing is built."""
     from ros_harness import build_tf2_msgs
 
-    return build_tf2_msgs(tmp_path_factory.mktemp("tf2_ws"))
+    tf2 = build_tf2_msgs(tmp_path_factory.mktemp("tf2_ws"))
+    tf2.activate()
+    return tf2

@@ -123,11 +123,29 @@ def build_package(work: Path) -> RosPrefix:
     return RosPrefix(install, prefix, env)
 
 
-def configure_dds_env(shm_profile: Path | None = REPO / "config" / "fastdds_shm.xml") -> dict[str, str]:
+SHIPPED_SHM_PROFILE = REPO / "config" / "fastdds_shm.xml"
+_LOOPBACK_ONLY = "<interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>"
+
+
+def loopback_shm_profile(work: Path, shipped: Path = SHIPPED_SHM_PROFILE) -> Path:
+    """The shipped large-SHM Fast DDS profile with its UDPv4 transport limited to 127.0.0.1, written to
+    ``work/fastdds_shm_loopback.xml``: the tests' processes use the shipped segment size and never send a packet
+    beyond the loopback interface (the shipped profile keeps UDP on every interface for multi-machine use)."""
+    text = shipped.read_text()
+    marker = "<type>UDPv4</type>"
+    if text.count(marker) != 1:
+        raise RuntimeError(f"{shipped}: expected exactly one UDPv4 transport descriptor")
+    work.mkdir(parents=True, exist_ok=True)
+    out = work / "fastdds_shm_loopback.xml"
+    out.write_text(text.replace(marker, marker + _LOOPBACK_ONLY))
+    return out
+
+
+def configure_dds_env(shm_profile: Path | None = SHIPPED_SHM_PROFILE) -> dict[str, str]:
     """Set, in os.environ (call before any rclpy.init): ROS_DOMAIN_ID unique per run (BILOC_TEST_DOMAIN_ID
-    overrides), ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, FASTRTPS_DEFAULT_PROFILES_FILE=shm_profile (None: unset),
-    and AMENT_PREFIX_PATH defaulting to the venv (an ament prefix; ament_index needs the variable). Returns the
-    values set."""
+    overrides: parallel runs on one machine must each get their own), ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST,
+    FASTRTPS_DEFAULT_PROFILES_FILE=shm_profile (None: unset), and AMENT_PREFIX_PATH defaulting to the venv (an ament
+    prefix; ament_index needs the variable). Returns the values set."""
     values = {
         "ROS_DOMAIN_ID": os.environ.get("BILOC_TEST_DOMAIN_ID") or str(1 + os.getpid() % 101),
         "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
@@ -177,6 +195,7 @@ class Proc:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         self.killed = False
+        self.signals_sent: list[int] = []  # by stop(): more than one entry = the first signal did not end it
 
     def _read(self) -> None:
         assert self.popen.stdout is not None
@@ -224,12 +243,15 @@ class Proc:
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
         """Send ``sig`` and wait ``timeout`` s; escalate to SIGTERM, then SIGKILL (followed by ``fastdds shm clean``).
-        Returns the exit code (negative = killed by a signal); ``killed`` tells whether SIGKILL was needed."""
+        Returns the exit code (negative = killed by a signal). ``signals_sent`` lists what was sent: a test of clean
+        shutdown asserts ``proc.signals_sent == [sig]`` as well as the code, since an escalation can still exit 0;
+        ``killed`` tells whether SIGKILL was needed."""
         for s in (sig, signal.SIGTERM, signal.SIGKILL):
             if self.popen.poll() is not None:
                 break
             if s == signal.SIGKILL:
                 self.killed = True
+            self.signals_sent.append(int(s))
             self.popen.send_signal(s)
             try:
                 self.popen.wait(timeout=timeout)
@@ -247,6 +269,31 @@ class Proc:
     def __exit__(self, *_exc: object) -> None:
         if self.popen.poll() is None:
             self.stop()
+
+
+def cloud_cdr(
+    stamp_ns: int,
+    frame_id: str,
+    xyz: Any,
+    intensity: Any = None,
+    ring: Any = None,
+    time_s: Any = None,
+) -> bytes:
+    """A sensor_msgs/PointCloud2 as ROS 2 CDR bytes (what ``publish(bytes)`` sends), in the velodyne driver's
+    layout: xyz (N, 3) metres, intensity / ring / time_s (N,) or None (a None field is left out of the cloud).
+    Built with the core's own encoder (biloc_core.pointcloud.encode_xyzirt, biloc_core.bags.messages)."""
+    from biloc_core.bags.messages import POINTCLOUD2, make_pointcloud2, typestore
+    from biloc_core.pointcloud import encode_xyzirt
+
+    fields, step, data = encode_xyzirt(xyz, intensity, ring, time_s)
+    msg = make_pointcloud2(stamp_ns, frame_id, fields, step, data)
+    return bytes(typestore().serialize_cdr(msg, POINTCLOUD2))
+
+
+def wire(raw: bytes) -> bytes:
+    """The bytes a raw subscriber receives for a published CDR payload: Fast DDS pads the serialized payload with
+    zeros to a multiple of 4 bytes (measured: a 3345-byte cloud arrives as 3348 bytes, its first 3345 unchanged)."""
+    return raw + b"\0" * (-len(raw) % 4)
 
 
 class RosClient:
@@ -336,6 +383,19 @@ class RosClient:
     def wait_for_service(self, client: Any, timeout: float = MATCH_TIMEOUT_S) -> None:
         self.spin_until(lambda: client.service_is_ready(), timeout, f"service {client.srv_name}")
 
+    def call(self, client: Any, request: Any, timeout: float = MATCH_TIMEOUT_S) -> Any:
+        """Call a service (waiting for it first) and spin until the response; returns it."""
+        self.wait_for_service(client, timeout)
+        future = client.call_async(request)
+        self.spin_until(future.done, timeout, f"the response of {client.srv_name}")
+        return future.result()
+
+    def publish_when_matched(self, publisher: Any, payloads: Sequence[Any], n_subscribers: int = 1) -> None:
+        """Wait until ``publisher`` has ``n_subscribers`` and publish each payload (messages or raw CDR ``bytes``)."""
+        self.wait_for_subscribers(publisher, n_subscribers)
+        for payload in payloads:
+            publisher.publish(payload)
+
     def wait_for_node(self, name: str, timeout: float = MATCH_TIMEOUT_S) -> None:
         self.spin_until(lambda: name in self.node.get_node_names(), timeout, f"node {name}")
 
@@ -383,6 +443,34 @@ class Tf2Msgs:
     ``with_env(env)`` returns a copy of ``env`` in which a child process imports it (set before Python starts)."""
 
     prefix: Path | None
+
+    def activate(self) -> None:
+        """Make tf2_msgs importable in THIS process (pytest's), where the variables ``with_env`` sets come too late:
+        its site-packages on sys.path; its lib on LD_LIBRARY_PATH in os.environ (rosidl_typesupport_c looks the
+        typesupport library up through that variable when a message is first used); and its shared libraries
+        preloaded, because the dynamic loader read LD_LIBRARY_PATH at process start and would not find the
+        extension modules' dependencies otherwise."""
+        import ctypes
+
+        if self.prefix is None:
+            return
+        site = str(site_packages(self.prefix))
+        if site not in sys.path:
+            sys.path.insert(0, site)
+        lib = self.prefix / "lib"
+        if str(lib) not in os.environ.get("LD_LIBRARY_PATH", "").split(os.pathsep):
+            os.environ["LD_LIBRARY_PATH"] = _prepend(str(lib), os.environ.get("LD_LIBRARY_PATH"))
+        pending = sorted(lib.glob("lib*.so"))
+        while pending:  # load in dependency order: retry what failed until nothing more loads
+            failed = []
+            for path in pending:
+                try:
+                    ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+                except OSError:
+                    failed.append(path)
+            if len(failed) == len(pending):
+                raise RuntimeError(f"cannot load {failed[0]} (tf2_msgs stand-in)")
+            pending = failed
 
     def with_env(self, env: dict[str, str]) -> dict[str, str]:
         out = dict(env)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_harness import Proc
+from ros_harness import Proc, wire
 
 from biloc_core.bags.writer import BagWriter
 
@@ -28,12 +28,6 @@ def _write_ros2_bag(path: Path, storage: str = "mcap") -> None:
         for k in range(10):
             xyz = rng.normal(size=(200, 3)).astype(np.float32)
             w.write_cloud("/velodyne_points", T0 + k * S // 10 + 5_000_000, "velodyne", xyz, np.full(200, 7.0))
-
-
-def wire(raw: bytes) -> bytes:
-    """The bytes a raw subscriber receives for a published CDR payload: Fast DDS pads the serialized payload with
-    zeros to a multiple of 4 bytes (measured: a 3345-byte cloud arrives as 3348 bytes, its first 3345 unchanged)."""
-    return raw + b"\0" * (-len(raw) % 4)
 
 
 def _bag_messages(path: Path) -> dict[str, list[tuple[int, bytes]]]:
@@ -281,3 +275,24 @@ def test_split_ros_args_keeps_own_remap_flags() -> None:
     assert own == ["replay", "b", "--remap", "/a:=/b", "--rate", "2"]
     assert ros == ["replay", "--ros-args", "-p", "use_sim_time:=true", "--"]
     assert split_ros_args(["x", "--ros-args", "-r", "c:=d"]) == (["x"], ["x", "--ros-args", "-r", "c:=d"])
+
+
+def test_replay_tf_static_with_the_tf2_msgs_stand_in(ros_prefix, ros_client, tf2_msgs_env, ros2_bag: Path) -> None:
+    # With tf2_msgs importable (the stand-in built from TFMessage's definition), /tf_static is played too, latched
+    # (a ROS 2 bag without recorded QoS plays it reliable + volatile, so the subscriber is up first)
+    from tf2_msgs.msg import TFMessage
+
+    tf = ros_client.collect("/tf_static", TFMessage)
+    cmd = [ros_prefix.executable("replay"), ros2_bag, "--topics", "/tf_static", "--wait-for-subscribers", "20"]
+    with Proc(cmd, tf2_msgs_env.with_env(ros_prefix.env)) as proc:
+        ros_client.spin_until(lambda: proc.popen.poll() is not None and len(tf) == 1, what="/tf_static")
+        assert proc.wait() == 0, proc.tail()
+    assert "skipping" not in proc.output
+    (t,) = tf[0][1].transforms
+    assert (t.header.frame_id, t.child_frame_id) == ("base_link", "velodyne")
+    assert (t.transform.translation.x, t.transform.translation.z, t.transform.rotation.w) == (
+        pytest.approx(0.3),
+        pytest.approx(1.8),
+        1.0,
+    )
+    assert t.header.stamp.sec * S + t.header.stamp.nanosec == T0
