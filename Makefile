@@ -1,5 +1,10 @@
 # BiLoc-ROS developer entry points.
 #   make test         - create .venv (Python 3.11, pinned deps), build the C extensions, run pytest
+#   make venv         - only the set-up: requirements.txt; the ROS 2 Jazzy wheels (requirements-ros.txt) only where
+#                       `import rclpy` fails (never beside a real ROS install: source its setup.bash first, and the
+#                       venv then sees it through --system-site-packages); the build wheels for the tests' tf2_msgs
+#                       stand-in (requirements-tf-build.txt) only where rclpy comes from those wheels and tf2_msgs does
+#                       not import
 #   make lint         - ruff
 #   make cross-tools  - Debian's aarch64 cross compiler and qemu-user for the kernels' aarch64 C tests (root; CI)
 #   make ctest[-aarch64] - the kernels' own C test program (native / aarch64 under qemu-user)
@@ -14,10 +19,27 @@ NATIVE_SRC := biloc_core/_projection.c biloc_core/binary/_attnquant.c $(wildcard
 
 venv: $(NATIVE)
 
-$(STAMP): requirements.txt setup.py setup.cfg package.xml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+# A real ROS 2 install (/opt/ros/<distro>): the venv sees its rclpy and apt's numpy through --system-site-packages
+ROS_SYSTEM := $(firstword $(wildcard /opt/ros/*/setup.bash))
+VENV_FLAGS := $(if $(ROS_SYSTEM),--system-site-packages,)
+
+$(STAMP): requirements.txt requirements-ros.txt requirements-tf-build.txt setup.py setup.cfg package.xml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
 	touch $(VENV)/COLCON_IGNORE
 	$(PY) -m pip install -q -r requirements.txt
+	@if $(PY) -c 'import rclpy' 2>/dev/null; then \
+	  echo "rclpy imports already: the ROS wheels (requirements-ros.txt) are not installed"; \
+	elif [ -n "$(ROS_SYSTEM)" ]; then \
+	  echo "error: $(ROS_SYSTEM) exists but rclpy does not import: 'source $(ROS_SYSTEM)' and run make again" \
+	    "(the ROS wheels are never installed beside a real ROS install)" >&2; exit 1; \
+	else \
+	  echo "pip install -r requirements-ros.txt"; $(PY) -m pip install -q -r requirements-ros.txt; \
+	fi
+	@if $(PY) -c 'import sys, rclpy; sys.exit(not rclpy.__file__.startswith(sys.prefix))' 2>/dev/null \
+	    && ! $(PY) -c 'from tf2_msgs.msg import TFMessage' 2>/dev/null; then \
+	  echo "pip install -r requirements-tf-build.txt (the tests build a tf2_msgs stand-in)"; \
+	  $(PY) -m pip install -q -r requirements-tf-build.txt && $(PY) scripts/fix_ros_wheel_cmake_paths.py $(VENV); \
+	fi
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
