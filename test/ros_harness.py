@@ -290,10 +290,20 @@ def cloud_cdr(
     return bytes(typestore().serialize_cdr(msg, POINTCLOUD2))
 
 
-def wire(raw: bytes) -> bytes:
-    """The bytes a raw subscriber receives for a published CDR payload: Fast DDS pads the serialized payload with
-    zeros to a multiple of 4 bytes (measured: a 3345-byte cloud arrives as 3348 bytes, its first 3345 unchanged)."""
-    return raw + b"\0" * (-len(raw) % 4)
+def same_payload(received: bytes, sent: bytes) -> bool:
+    """Whether raw bytes received are the CDR payload that was published, byte for byte. Fast DDS may pad a payload
+    with up to 3 zero bytes to a multiple of 4 (measured: a 3345-byte message sent whole arrives as 3348 bytes, its
+    first 3345 unchanged; a fragmented ~840 KB cloud arrives unpadded); nothing else may differ."""
+    pad = len(received) - len(sent)
+    return 0 <= pad < 4 and received[: len(sent)] == sent and not any(received[len(sent) :])
+
+
+def assert_same_payloads(received: Sequence[bytes], sent: Sequence[bytes]) -> None:
+    """Every payload received equals the one sent at the same position (:func:`same_payload`), none missing or extra:
+    byte-identical and in order."""
+    assert len(received) == len(sent), f"{len(received)} payloads received, {len(sent)} sent"
+    for i, (got, want) in enumerate(zip(received, sent, strict=True)):
+        assert same_payload(got, want), f"payload {i}: {len(got)} bytes received differ from the {len(want)} sent"
 
 
 class RosClient:

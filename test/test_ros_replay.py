@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_harness import Proc, wire
+from ros_harness import Proc, assert_same_payloads, same_payload
 
 from biloc_core.bags.writer import BagWriter
 
@@ -75,8 +75,8 @@ def test_replay_ros2_bag_bytes_order_clock(ros_prefix, ros_client, ros2_bag: Pat
         )
         assert proc.wait() == 0, proc.tail()
     want = _bag_messages(ros2_bag)
-    assert [m for _t, m in clouds] == [wire(raw) for _t, raw in want["/velodyne_points"]]  # byte-identical, in order
-    assert [m for _t, m in odom] == [wire(raw) for _t, raw in want["/odom"]]
+    assert_same_payloads([m for _t, m in clouds], [raw for _t, raw in want["/velodyne_points"]])  # identical, in order
+    assert_same_payloads([m for _t, m in odom], [raw for _t, raw in want["/odom"]])
     # /tf_static's package (tf2_msgs) is not importable in this environment: named, skipped, the rest played
     assert "skipping /tf_static" in proc.output and "'tf2_msgs' is not installed" in proc.output
     # /clock: never backwards within a bag, within the bag's span, and exactly each message's time was published
@@ -148,7 +148,7 @@ def test_replay_ros1_bag_is_reserialised(ros_prefix, ros_client, tmp_path: Path)
         ros_client.spin_until(lambda: proc.popen.poll() is not None and len(got) == 20, what="20 odometry messages")
         assert proc.wait() == 0, proc.tail()
     for (_t, raw), msg in zip(got, sent, strict=True):
-        assert raw == wire(bytes(ts2.serialize_cdr(msg, "nav_msgs/msg/Odometry")))  # ROS 2 CDR of the same message
+        assert same_payload(raw, bytes(ts2.serialize_cdr(msg, "nav_msgs/msg/Odometry")))  # ROS 2 CDR of the message
         back = ts2.deserialize_cdr(raw, "nav_msgs/msg/Odometry")
         assert back.header.stamp.nanosec == msg.header.stamp.nanosec and back.header.frame_id == "map"
         assert back.pose.pose.position.x == msg.pose.pose.position.x
@@ -176,13 +176,13 @@ def test_replay_topics_remap_window(ros_prefix, ros_client, ros2_bag: Path) -> N
         "--wait-for-subscribers",
         "20",
     ]
-    want = [wire(raw) for t, raw in _bag_messages(ros2_bag)["/odom"] if T0 + 0.2 * S <= t <= T0 + 0.5 * S]
+    want = [raw for t, raw in _bag_messages(ros2_bag)["/odom"] if T0 + 0.2 * S <= t <= T0 + 0.5 * S]
     assert len(want) == 16  # odometry at 50 Hz over [0.2, 0.5] s, both ends included
     proc = Proc(cmd, ros_prefix.env)
     with proc:
         ros_client.spin_until(lambda: proc.popen.poll() is not None and len(odom2) == len(want), what="/odom2")
         assert proc.wait() == 0, proc.tail()
-    assert [m for _t, m in odom2] == want
+    assert_same_payloads([m for _t, m in odom2], want)
     ros_client.spin_for_quiet(lambda: len(odom2) + len(clouds) + len(odom), quiet_s=0.3)
     assert len(odom2) == len(want) and clouds == [] and odom == []
     assert "skipping" not in proc.output  # /tf_static was not requested, so not even looked at
@@ -296,3 +296,55 @@ def test_replay_tf_static_with_the_tf2_msgs_stand_in(ros_prefix, ros_client, tf2
         1.0,
     )
     assert t.header.stamp.sec * S + t.header.stamp.nanosec == T0
+
+
+def test_replay_real_bags_in_order_with_clock_jumps(ros_prefix, ros_client, real_bags: list[Path]) -> None:
+    # The real bags of shared/data/real one after another (VLP-32C, then three Ouster bags, their topic remapped):
+    # every cloud byte-identical and in the order given; /clock runs within each bag's span and jumps between bags
+    # (backwards twice, forwards once: the recordings are years apart), never mixing two bags.
+    PointCloud2, _Odometry, Clock = _types()
+    clouds = ros_client.collect("/velodyne_points", PointCloud2, raw=True)
+    clock = ros_client.collect("/clock", Clock, qos=ros_client.qos(reliable=False, depth=1000))
+    cmd = [ros_prefix.executable("replay"), *real_bags, "--remap", "/ouster/points:=/velodyne_points", "--clock"]
+    want = [_bag_messages(b) for b in real_bags]
+    sent = [(t, raw) for msgs in want for topic in msgs for t, raw in msgs[topic]]
+    assert len(sent) == 8
+    with Proc([*cmd, "--rate", "4", "--wait-for-subscribers", "20"], ros_prefix.env) as proc:
+        ros_client.spin_until(lambda: proc.popen.poll() is not None and len(clouds) == 8, what="8 real clouds")
+        assert proc.wait() == 0, proc.tail()
+    assert_same_payloads([m for _t, m in clouds], [raw for _t, raw in sent])
+    spans = [(min(t for t, _r in m[k]), max(t for t, _r in m[k])) for m in want for k in m]
+    ticks = [_stamp_ns(m) for _t, m in clock]
+    owner = [next(i for i, (a, b) in enumerate(spans) if a <= v <= b) for v in ticks]  # StopIteration: off-span tick
+    assert owner == sorted(owner) and set(owner) == {0, 1, 2, 3}
+    for i in range(4):
+        mine = [v for v, o in zip(ticks, owner, strict=True) if o == i]
+        assert mine == sorted(mine) and mine[0] == spans[i][0] and mine[-1] == spans[i][1]
+
+
+def test_replay_progress_line_on_a_terminal(ros_prefix, real_bags: list[Path]) -> None:
+    import os
+    import pty
+    import subprocess
+
+    main, sub = pty.openpty()
+    cmd = [str(ros_prefix.executable("replay")), str(real_bags[0]), "--rate", "4"]
+    with subprocess.Popen(cmd, env=ros_prefix.env, stdout=subprocess.DEVNULL, stderr=sub) as p:
+        os.close(sub)
+        text = b""
+        while True:
+            try:
+                chunk = os.read(main, 4096)
+            except OSError:  # EIO: the child closed the terminal
+                break
+            if not chunk:
+                break
+            text += chunk
+        assert p.wait(timeout=20) == 0
+    os.close(main)
+    out = text.decode(errors="replace")
+    assert "\r[bag 1/1] vlp32c_garage" in out and "msgs published" in out
+    # and never on a pipe (the other tests' output has no carriage return)
+    with Proc(cmd, ros_prefix.env) as proc:
+        assert proc.wait() == 0
+    assert "\r" not in proc.output and "msgs published" not in proc.output
