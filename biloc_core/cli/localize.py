@@ -30,6 +30,10 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def _num(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() else f"{v:g}"
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from biloc_core.inference import setting_specs
 
@@ -44,15 +48,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     for spec in setting_specs():
         rng = []
         if spec.min is not None or spec.max is not None:
-            rng.append(f"range {spec.min:g} .. {spec.max:g}")
+            rng.append(f"range {_num(spec.min)} .. {_num(spec.max)}")
         default = list(spec.default) if spec.kind == "float_list" else spec.default
         rng.append(f"default {default!r}")
-        kwargs: dict = {"type": _TYPES[spec.kind], "default": None, "help": f"{spec.description} ({'; '.join(rng)})"}
+        kwargs: dict = {
+            "type": _TYPES[spec.kind],
+            "default": None,
+            "metavar": {"int": "N", "float": "X", "str": "NAME", "float_list": "X"}[spec.kind],
+            "help": f"{spec.description} ({'; '.join(rng)})",
+        }
         if spec.choices:
             kwargs["choices"] = list(spec.choices)
+            kwargs["metavar"] = "{" + ",".join(spec.choices) + "}"
         if spec.kind == "float_list":
             kwargs["nargs"] = "*"
-            kwargs["metavar"] = "V"
         g.add_argument(_flag(spec.name), dest=f"setting_{spec.name}", **kwargs)
 
 
