@@ -1,6 +1,7 @@
 """Writes test/data/seam_golden.npz: what the committed standard BiLoc deploy model computes on sim-town tiny's
 test drive, stored BEFORE the inference seam moved the loader and the encode / decode loops (issue 17), so that
-test_inference_golden.py can check that the refactor changed no bit.
+test_inference_golden.py can check that the refactor changed no bit. (Rerun today, it writes the same features and
+fixed-x_T decodes; its evaluate_model predictions then follow the seam's per-window noise.)
 
 Run from the repository root:  .venv/bin/python test/data/make_seam_golden.py  (about 30 s on one core).
 
@@ -38,8 +39,7 @@ def main() -> None:
     from biloc_core.data.cache import CacheSettings, FrameCache, build_cache
     from biloc_core.data.windows import window_indices
     from biloc_core.evaluate import evaluate_model
-    from biloc_core.projection import ProjectionConfig
-    from biloc_core.train import load_model
+    from biloc_core.inference import load_localizer
 
     torch.set_num_threads(1)
     tmp = Path(tempfile.mkdtemp(prefix="seam-golden-"))
@@ -49,9 +49,9 @@ def main() -> None:
         capture_output=True,
     )
     bag = tmp / "sim" / "test_00"
-    model, info = load_model(str(MODEL))
+    model, info = load_localizer(MODEL)
     settings = CacheSettings(
-        projection=ProjectionConfig.from_dict(info.projection),
+        projection=info.projection,
         cloud_topic="/velodyne_points",
         pose_topic="/ground_truth",
     )
