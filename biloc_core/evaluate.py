@@ -40,8 +40,6 @@ from biloc_core.geometry import (
     euler_from_quat,
     pose_errors,
     quat_mean,
-    rotation_error_deg,
-    translation_error_m,
 )
 from biloc_core.inference import decode_windows, encode_frames, load_localizer
 from biloc_core.retrieval import ScanContextConfig, ScanContextIndex
@@ -127,8 +125,7 @@ class Predictions:
 
     def save_csv(self, path: str | os.PathLike) -> None:
         """One row per frame: stamp, ground truth, K=1 prediction, errors (and the K-mean when K > 1)."""
-        t_err = translation_error_m(self.t_pred, self.t_gt)
-        r_err = rotation_error_deg(self.q_pred, self.q_gt)
+        t_err, r_err = known_pose_errors(self.t_pred, self.q_pred, self.t_gt, self.q_gt)
         cols = ["frame", "stamp_ns", "tx", "ty", "tz", "qw", "qx", "qy", "qz"]
         cols += ["tx_hat", "ty_hat", "tz_hat", "qw_hat", "qx_hat", "qy_hat", "qz_hat", "err_t_m", "err_r_deg"]
         if self.seen is not None:
@@ -151,6 +148,19 @@ class Predictions:
 
 
 # --- errors and summaries -------------------------------------------------------------------------------------
+
+
+def known_pose_errors(
+    t_hat: np.ndarray, q_hat: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~biloc_core.geometry.pose_errors` (m, deg) of (N, 3) / (N, 4) poses where the truth is known (finite),
+    NaN where it is not (``biloc localize`` on frames without ground truth)."""
+    t_gt, q_gt = np.asarray(t_gt, np.float64), np.asarray(q_gt, np.float64)
+    ok = np.isfinite(t_gt).all(axis=-1) & np.isfinite(q_gt).all(axis=-1)
+    t_err, r_err = np.full(ok.shape, np.nan), np.full(ok.shape, np.nan)
+    if ok.any():
+        t_err[ok], r_err[ok] = pose_errors(np.asarray(t_hat)[ok], np.asarray(q_hat)[ok], t_gt[ok], q_gt[ok])
+    return t_err, r_err
 
 
 def summarize(t_err: np.ndarray, r_err: np.ndarray) -> dict[str, float]:

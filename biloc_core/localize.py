@@ -12,10 +12,11 @@ a window cross bags). Outputs under OUT:
 - ``predictions/<bag>.npz`` / ``.csv``: evaluate's :class:`~biloc_core.evaluate.Predictions` (t_hyp / q_hyp = the K
   hypotheses, hypothesis 0 = the K = 1 answer; the truth interpolated from the bag's ground truth where it has one,
   NaN otherwise; extra: ``t_published`` / ``q_published``, ``covariance`` (N, 6, 6), ``covariance_diagonal`` (N, 6),
-  ``spread_m``, ``ambiguous``, ``window_stamps_ns`` (N, 3)) and ``predictions/<bag>_estimates.csv`` (per stamp: the
+  ``spread_m``, ``ambiguous``, ``reset`` (the stream reset this scan started: "", "backwards" or "gap"),
+  ``window_stamps_ns`` (N, 3)) and ``predictions/<bag>_estimates.csv`` (per stamp: the
   published pose, its errors, the covariance diagonal; :func:`biloc_core.score.write_estimates_csv`);
 - ``summary.json``: model, settings, counts of scans without an estimate by :class:`~biloc_core.inference.DropReason`,
-  per-bag counts, median stage times.
+  per-bag counts and stream resets (a jump back or a gap beyond ``max_gap_s``), median stage times.
 
 Typed errors: a missing or unreadable model (ModelFileError), a bag without a PointCloud2 topic or without clouds
 (TopicError / BagError), clouds that do not fit the model's sensor (ConfigError, with the check's detail).
@@ -57,6 +58,7 @@ class BagResult:
     clouds: int
     estimates: list[Estimate] = field(default_factory=list)
     dropped: list[NoEstimate] = field(default_factory=list)
+    resets: dict[str, int] = field(default_factory=dict)  # stream resets inside the bag by cause (backwards, gap)
     predictions: Predictions | None = None
 
 
@@ -134,6 +136,7 @@ def _predictions(res: BagResult, frame_of: dict[int, int], truth_gap_s: float) -
             "covariance_diagonal": np.diagonal(cov, axis1=1, axis2=2).copy(),
             "spread_m": np.array([e.spread_m for e in est]),
             "ambiguous": np.array([e.ambiguous for e in est]),
+            "reset": np.array([e.reset for e in est]),
             "window_stamps_ns": np.stack([e.window_stamps_ns for e in est]),
         },
     )
@@ -193,6 +196,7 @@ def localize_bags(
             name = bag_name(path)
             res = BagResult(name, os.fspath(path), topic, int(stamps.size))
             loc.reset()
+            resets_before = Counter(loc.resets)
             if on_bag:
                 on_bag(name, int(stamps.size))
             order = np.sort(stamps, kind="stable")
@@ -213,6 +217,7 @@ def localize_bags(
                         res.dropped.append(out_)
                     if on_scan:
                         on_scan(name, i + 1, res.clouds)
+            res.resets = dict(Counter(loc.resets) - resets_before)
             if res.estimates:
                 res.predictions = _predictions(res, frame_of, truth_gap_s)
                 _save(res.predictions, out / "predictions")
@@ -261,6 +266,7 @@ def summary(result: LocalizeResult, model: str, loc: OnlineLocalizer) -> dict[st
                 "clouds": b.clouds,
                 "estimates": len(b.estimates),
                 "dropped": dict(Counter(d.reason.value for d in b.dropped)),
+                "resets": b.resets,
             }
             for b in result.bags
         ],

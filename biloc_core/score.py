@@ -61,6 +61,7 @@ from biloc_core.consistency import BLOCK_TITLES, BLOCKS, covariance_calibration
 from biloc_core.errors import BagError, PoseError, TopicError
 from biloc_core.evaluate import (
     Predictions,
+    known_pose_errors,
     markdown_table,
     mean_pose,
     report,
@@ -632,7 +633,7 @@ def write_estimates_csv(
     without one), the covariance diagonal (var_x .. var_rz, m^2 and rad^2, when ``covariance`` (N, 6, 6) is given)
     and NEES per block of :data:`~biloc_core.consistency.BLOCKS` (when ``nees_rows`` is given)."""
     p = published
-    te, re = pose_errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
+    te, re = known_pose_errors(p.t_pred, p.q_pred, p.t_gt, p.q_gt)
     nees_rows = nees_rows or {}
     cols = ["frame", "stamp_ns", "tx_hat", "ty_hat", "tz_hat", "qw_hat", "qx_hat", "qy_hat", "qz_hat"]
     cols += ["err_t_m", "err_r_deg"]

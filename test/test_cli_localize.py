@@ -3,7 +3,6 @@ equal to `biloc evaluate` on the same frames with the committed deploy model."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -11,7 +10,7 @@ import numpy as np
 import pytest
 
 from biloc_core.bags import messages as m
-from biloc_core.bags.reader import open_bag
+from biloc_core.bags.reader import iter_messages, open_bag
 from biloc_core.bags.writer import BagWriter
 from biloc_core.cli import build_parser, main
 from biloc_core.cli.localize import settings_from_args
@@ -31,14 +30,13 @@ N_SCANS = 8
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """sim-town tiny's test drive, its first 8 scans, recorded every 4th sweep: the committed model's 0.4 s period
-    (tiny's own 0.6 s would give the online path, which windows with the model's period, other windows than
-    evaluate, which windows with the recording's)."""
+    """sim-town tiny's test drive, its first 8 scans (0.6 s apart; the committed model's period is 0.4 s, and both
+    paths window by the model's)."""
     from biloc_core.sim.generate import generate
     from biloc_core.sim.presets import get_sim_preset
 
     out = tmp_path_factory.mktemp("sim")
-    generate(dataclasses.replace(get_sim_preset("tiny"), sweep_stride=4), out, drives=["test_00"], max_scans=N_SCANS)
+    generate(get_sim_preset("tiny"), out, drives=["test_00"], max_scans=N_SCANS)
     return out / "test_00"
 
 
@@ -191,9 +189,41 @@ def test_drops_are_counted_by_reason(drive: Path, tmp_path: Path, capsys) -> Non
         "clouds": N_SCANS,
         "estimates": 0,
         "dropped": {"too_few_points": N_SCANS},
+        "resets": {},
     }
     assert not (out / "predictions" / "test_00.npz").exists()
     assert messages_in(out / "estimates") == 0
+
+
+def test_a_gap_resets_the_stream_and_a_repeated_stamp_is_dropped(drive: Path, tmp_path: Path, capsys) -> None:
+    """The drive's clouds re-stamped 100 s later from scan 4 on (a gap beyond max_gap_s), scan 2 recorded twice:
+    the gap's scan is answered as the first of a new stream and counted as a reset, the repeat is dropped."""
+    import dataclasses as dc
+
+    edited = tmp_path / "gap"
+    with open_bag(drive) as reader, BagWriter(edited) as w:
+        clouds = [msg for _, _, msg in iter_messages(reader, "/velodyne_points", (m.POINTCLOUD2,))]
+        for i, msg in enumerate(clouds[:3] + [clouds[2]] + clouds[3:]):
+            stamp = m.stamp_to_ns(msg.header.stamp) + (100 * S if i >= 5 else 0)
+            msg = dc.replace(msg, header=m.make_header(stamp, msg.header.frame_id))
+            w.write_raw("/velodyne_points", m.POINTCLOUD2, stamp, msg)
+    out = tmp_path / "loc"
+    argv = ["localize", "--model", str(MODEL), "--bags", str(edited), "--out", str(out), "--no-progress"]
+    assert main([*argv, "--hypotheses", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert f"gap: {N_SCANS} estimates from {N_SCANS + 1} clouds on /velodyne_points; 1 reset(s) by gap" in printed
+    assert "no estimate for 1 scan(s): duplicate_stamp 1" in printed
+    p = Predictions.load_npz(out / "predictions" / "gap.npz")
+    assert list(p.extra["reset"]) == ["", "", "", "", "gap", "", "", ""]
+    # the new stream's first window clamps to its first frame
+    np.testing.assert_array_equal(p.extra["window_stamps_ns"][4], [p.stamp_ns[4]] * 3)
+    assert json.loads((out / "summary.json").read_text())["bags"][0]["resets"] == {"gap": 1}
+    # the edited bag has no ground truth: NaN truth and errors, the files still written
+    assert np.isnan(p.t_gt).all()
+    for name in ("gap.csv", "gap_estimates.csv"):
+        head, *rows = (out / "predictions" / name).read_text().splitlines()
+        col = head.split(",").index("err_t_m")
+        assert len(rows) == N_SCANS and all(r.split(",")[col] == "nan" for r in rows)
 
 
 def messages_in(path: Path) -> int:

@@ -111,7 +111,11 @@ def run(args: argparse.Namespace) -> int:
     for w in res.warnings:
         print(f"warning: {w}", file=sys.stderr)
     for b in res.bags:
-        print(f"{b.name}: {len(b.estimates)} estimates from {b.clouds} clouds on {b.cloud_topic}")
+        resets = ", ".join(f"{v} reset(s) by {k}" for k, v in b.resets.items())
+        print(
+            f"{b.name}: {len(b.estimates)} estimates from {b.clouds} clouds on {b.cloud_topic}"
+            + (f"; {resets}" if resets else "")
+        )
     dropped = res.drop_counts()
     total = sum(dropped.values())
     print(
