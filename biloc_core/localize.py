@@ -38,7 +38,7 @@ from biloc_core.bags.messages import POINTCLOUD2, stamp_to_ns
 from biloc_core.bags.reader import bag_name, default_cloud_topic, iter_messages, open_bag
 from biloc_core.bags.writer import BagWriter
 from biloc_core.data.cache import CacheSettings
-from biloc_core.errors import BagError, ConfigError, TopicError
+from biloc_core.errors import BagError, ConfigError, PoseError, TopicError
 from biloc_core.evaluate import Predictions, write_json
 from biloc_core.inference import DropReason, Estimate, LocalizerSettings, NoEstimate, OnlineLocalizer
 from biloc_core.pointcloud import decode_message
@@ -103,23 +103,28 @@ def _clouds_in_stamp_order(reader: Any, topic: str, stamps: np.ndarray):
             nxt += 1
 
 
-def _truth_at(path: str | os.PathLike, stamps_ns: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """The bag's ground truth interpolated to ``stamps_ns`` ((N, 3), (N, 4)); NaN where it has none."""
+def _truth_at(
+    path: str | os.PathLike, stamps_ns: np.ndarray, max_gap_s: float
+) -> tuple[np.ndarray, np.ndarray, str | None]:
+    """The bag's ground truth interpolated to ``stamps_ns`` ((N, 3), (N, 4)), NaN where it has none, and why it has
+    none at all (None when it has some)."""
     n = stamps_ns.shape[0]
     t, q = np.full((n, 3), np.nan), np.full((n, 4), np.nan)
     try:
         track, _ = read_truth(path)
-    except (TopicError, BagError, ValueError):
-        return t, q
+    except (TopicError, PoseError) as err:
+        return t, q, f"bag {os.fspath(path)}: no ground truth for the predictions (their truth is NaN): {err}"
     ti, qi, valid = track.interpolate(stamps_ns, max_gap_s)
     t[valid], q[valid] = ti[valid], qi[valid]
-    return t, q
+    return t, q, None
 
 
-def _predictions(res: BagResult, frame_of: dict[int, int], truth_gap_s: float) -> Predictions:
+def _predictions(res: BagResult, frame_of: dict[int, int], truth_gap_s: float, warnings: list[str]) -> Predictions:
     est = res.estimates
     stamps = np.array([e.stamp_ns for e in est], np.int64)
-    t_gt, q_gt = _truth_at(res.path, stamps, truth_gap_s)
+    t_gt, q_gt, why = _truth_at(res.path, stamps, truth_gap_s)
+    if why:
+        warnings.append(why)
     cov = np.stack([e.covariance for e in est])
     return Predictions(
         name=res.name,
@@ -176,6 +181,7 @@ def localize_bags(
     frame = frame_id or model_frame_id(loc)
     (out / "predictions").mkdir(parents=True, exist_ok=True)
     results: list[BagResult] = []
+    warnings: list[str] = []
     # check every bag before writing anything: a bag without clouds fails at once, not after an hour of others
     plans: list[tuple[str | os.PathLike, str, np.ndarray]] = []
     for path in bags:
@@ -219,10 +225,10 @@ def localize_bags(
                         on_scan(name, i + 1, res.clouds)
             res.resets = dict(Counter(loc.resets) - resets_before)
             if res.estimates:
-                res.predictions = _predictions(res, frame_of, truth_gap_s)
+                res.predictions = _predictions(res, frame_of, truth_gap_s, warnings)
                 _save(res.predictions, out / "predictions")
             results.append(res)
-    result = LocalizeResult(results, frame, settings, list(loc.warnings))
+    result = LocalizeResult(results, frame, settings, [*loc.warnings, *warnings])
     write_json(out / "summary.json", summary(result, os.fspath(model), loc))
     return result
 

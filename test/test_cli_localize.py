@@ -210,7 +210,8 @@ def test_a_gap_resets_the_stream_and_a_repeated_stamp_is_dropped(drive: Path, tm
     out = tmp_path / "loc"
     argv = ["localize", "--model", str(MODEL), "--bags", str(edited), "--out", str(out), "--no-progress"]
     assert main([*argv, "--hypotheses", "2"]) == 0
-    printed = capsys.readouterr().out
+    printed, err = capsys.readouterr()
+    assert f"warning: bag {edited}: no ground truth for the predictions (their truth is NaN)" in err
     assert f"gap: {N_SCANS} estimates from {N_SCANS + 1} clouds on /velodyne_points; 1 reset(s) by gap" in printed
     assert "no estimate for 1 scan(s): duplicate_stamp 1" in printed
     p = Predictions.load_npz(out / "predictions" / "gap.npz")
