@@ -12,10 +12,11 @@ a window cross bags). Outputs under OUT:
 - ``predictions/<bag>.npz`` / ``.csv``: evaluate's :class:`~biloc_core.evaluate.Predictions` (t_hyp / q_hyp = the K
   hypotheses, hypothesis 0 = the K = 1 answer; the truth interpolated from the bag's ground truth where it has one,
   NaN otherwise; extra: ``t_published`` / ``q_published``, ``covariance`` (N, 6, 6), ``covariance_diagonal`` (N, 6),
-  ``spread_m``, ``ambiguous``, ``window_stamps_ns`` (N, 3)) and ``predictions/<bag>_estimates.csv`` (per stamp: the
+  ``spread_m``, ``ambiguous``, ``reset`` (the stream reset this scan started: "", "backwards" or "gap"),
+  ``window_stamps_ns`` (N, 3)) and ``predictions/<bag>_estimates.csv`` (per stamp: the
   published pose, its errors, the covariance diagonal; :func:`biloc_core.score.write_estimates_csv`);
 - ``summary.json``: model, settings, counts of scans without an estimate by :class:`~biloc_core.inference.DropReason`,
-  per-bag counts, median stage times.
+  per-bag counts and stream resets (a jump back or a gap beyond ``max_gap_s``), median stage times.
 
 Typed errors: a missing or unreadable model (ModelFileError), a bag without a PointCloud2 topic or without clouds
 (TopicError / BagError), clouds that do not fit the model's sensor (ConfigError, with the check's detail).
@@ -37,7 +38,7 @@ from biloc_core.bags.messages import POINTCLOUD2, stamp_to_ns
 from biloc_core.bags.reader import bag_name, default_cloud_topic, iter_messages, open_bag
 from biloc_core.bags.writer import BagWriter
 from biloc_core.data.cache import CacheSettings
-from biloc_core.errors import BagError, ConfigError, TopicError
+from biloc_core.errors import BagError, ConfigError, PoseError, TopicError
 from biloc_core.evaluate import Predictions, write_json
 from biloc_core.inference import DropReason, Estimate, LocalizerSettings, NoEstimate, OnlineLocalizer
 from biloc_core.pointcloud import decode_message
@@ -57,6 +58,7 @@ class BagResult:
     clouds: int
     estimates: list[Estimate] = field(default_factory=list)
     dropped: list[NoEstimate] = field(default_factory=list)
+    resets: dict[str, int] = field(default_factory=dict)  # stream resets inside the bag by cause (backwards, gap)
     predictions: Predictions | None = None
 
 
@@ -101,23 +103,28 @@ def _clouds_in_stamp_order(reader: Any, topic: str, stamps: np.ndarray):
             nxt += 1
 
 
-def _truth_at(path: str | os.PathLike, stamps_ns: np.ndarray, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """The bag's ground truth interpolated to ``stamps_ns`` ((N, 3), (N, 4)); NaN where it has none."""
+def _truth_at(
+    path: str | os.PathLike, stamps_ns: np.ndarray, max_gap_s: float
+) -> tuple[np.ndarray, np.ndarray, str | None]:
+    """The bag's ground truth interpolated to ``stamps_ns`` ((N, 3), (N, 4)), NaN where it has none, and why it has
+    none at all (None when it has some)."""
     n = stamps_ns.shape[0]
     t, q = np.full((n, 3), np.nan), np.full((n, 4), np.nan)
     try:
         track, _ = read_truth(path)
-    except (TopicError, BagError, ValueError):
-        return t, q
+    except (TopicError, PoseError) as err:
+        return t, q, f"bag {os.fspath(path)}: no ground truth for the predictions (their truth is NaN): {err}"
     ti, qi, valid = track.interpolate(stamps_ns, max_gap_s)
     t[valid], q[valid] = ti[valid], qi[valid]
-    return t, q
+    return t, q, None
 
 
-def _predictions(res: BagResult, frame_of: dict[int, int], truth_gap_s: float) -> Predictions:
+def _predictions(res: BagResult, frame_of: dict[int, int], truth_gap_s: float, warnings: list[str]) -> Predictions:
     est = res.estimates
     stamps = np.array([e.stamp_ns for e in est], np.int64)
-    t_gt, q_gt = _truth_at(res.path, stamps, truth_gap_s)
+    t_gt, q_gt, why = _truth_at(res.path, stamps, truth_gap_s)
+    if why:
+        warnings.append(why)
     cov = np.stack([e.covariance for e in est])
     return Predictions(
         name=res.name,
@@ -134,6 +141,7 @@ def _predictions(res: BagResult, frame_of: dict[int, int], truth_gap_s: float) -
             "covariance_diagonal": np.diagonal(cov, axis1=1, axis2=2).copy(),
             "spread_m": np.array([e.spread_m for e in est]),
             "ambiguous": np.array([e.ambiguous for e in est]),
+            "reset": np.array([e.reset for e in est]),
             "window_stamps_ns": np.stack([e.window_stamps_ns for e in est]),
         },
     )
@@ -173,6 +181,7 @@ def localize_bags(
     frame = frame_id or model_frame_id(loc)
     (out / "predictions").mkdir(parents=True, exist_ok=True)
     results: list[BagResult] = []
+    warnings: list[str] = []
     # check every bag before writing anything: a bag without clouds fails at once, not after an hour of others
     plans: list[tuple[str | os.PathLike, str, np.ndarray]] = []
     for path in bags:
@@ -193,6 +202,7 @@ def localize_bags(
             name = bag_name(path)
             res = BagResult(name, os.fspath(path), topic, int(stamps.size))
             loc.reset()
+            resets_before = Counter(loc.resets)
             if on_bag:
                 on_bag(name, int(stamps.size))
             order = np.sort(stamps, kind="stable")
@@ -213,11 +223,12 @@ def localize_bags(
                         res.dropped.append(out_)
                     if on_scan:
                         on_scan(name, i + 1, res.clouds)
+            res.resets = dict(Counter(loc.resets) - resets_before)
             if res.estimates:
-                res.predictions = _predictions(res, frame_of, truth_gap_s)
+                res.predictions = _predictions(res, frame_of, truth_gap_s, warnings)
                 _save(res.predictions, out / "predictions")
             results.append(res)
-    result = LocalizeResult(results, frame, settings, list(loc.warnings))
+    result = LocalizeResult(results, frame, settings, [*loc.warnings, *warnings])
     write_json(out / "summary.json", summary(result, os.fspath(model), loc))
     return result
 
@@ -261,6 +272,7 @@ def summary(result: LocalizeResult, model: str, loc: OnlineLocalizer) -> dict[st
                 "clouds": b.clouds,
                 "estimates": len(b.estimates),
                 "dropped": dict(Counter(d.reason.value for d in b.dropped)),
+                "resets": b.resets,
             }
             for b in result.bags
         ],
