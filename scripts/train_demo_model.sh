@@ -13,7 +13,7 @@
 # python3), THREADS (torch threads, default 1), NICE (default 5), STUDENT_EPOCHS (default: the recipe's).
 set -eu
 PYTHON=${PYTHON:-python3}
-THREADS=${THREADS:-1}
+THREADS=${THREADS:-1}  # one: two torch threads on the shared 2 cores ran ~30x slower (spinning)
 NICE=${NICE:-5}
 DATA=data/demo
 TEACHER=runs/demo_teacher
@@ -67,6 +67,6 @@ model, info = load_localizer(sys.argv[1])
 save_model(sys.argv[2], model, info)' "$STUDENT" "$MODELS/biloc-t-demo.model.safetensors"
 
 step evaluate biloc evaluate --model "$MODELS/biloc-t-demo.deploy.safetensors" \
-    --bags "$DATA/demo" "$DATA/test_00" "$DATA/test_01" -k 8 --threads "$THREADS" --cache-dir runs/demo_eval_cache \
+    --bags "$DATA/demo" "$DATA/test_00" "$DATA/test_01" -k 8 --threads "$THREADS" --cache-dir runs/demo_cache \
     --out "$EVAL"
 echo "done: $MODELS/biloc-t-demo.{deploy,model}.safetensors, $EVAL/results.md"
