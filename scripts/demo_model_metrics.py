@@ -27,6 +27,7 @@ import numpy as np
 from biloc_core.consistency import nees
 from biloc_core.demo_report import COVERED_PASSES, accuracy, cpu_name
 from biloc_core.evaluate import Predictions
+from biloc_core.geometry import pose_errors
 from biloc_core.inference.hypotheses import hypothesis_stats, pose_error_vector
 
 HELD_OUT = ("demo", "test_00", "test_01")
@@ -74,12 +75,13 @@ def accuracy_table(p: Predictions) -> dict[str, dict[str, dict]]:
     covered = p.passes >= COVERED_PASSES
     out: dict[str, dict[str, dict]] = {}
     for name, (t, q, n_t) in _rows(p).items():
-        out[name] = {
-            "covered": accuracy(
-                t[covered], q[covered], p.t_gt[covered], p.q_gt[covered], None if n_t is None else n_t[covered]
-            ),
-            "all": accuracy(t, q, p.t_gt, p.q_gt, n_t),
-        }
+        out[name] = {}
+        for part, m in (("covered", covered), ("all", np.ones(covered.shape, bool))):
+            a = accuracy(t[m], q[m], p.t_gt[m], p.q_gt[m], None if n_t is None else n_t[m])
+            te, re = pose_errors(t[m], q[m], p.t_gt[m], p.q_gt[m])
+            a["mean_position_m"] = float(te.mean()) if te.size else None
+            a["mean_orientation_deg"] = float(re.mean()) if re.size else None
+            out[name][part] = a
     return out
 
 
@@ -165,7 +167,8 @@ def markdown(out: dict) -> str:
         md.append(f"**{name}**")
         md.append("")
         md.append(
-            "| method | covered: n, median m / deg, p90 m, in 2 sigma | all: n, median m / deg, p90 m, in 2 sigma |"
+            "| method | covered: n, median m / deg, mean m, p90 m, in 2 sigma "
+            "| all: n, median m / deg, mean m, p90 m, in 2 sigma |"
         )
         md.append("|---|---|---|")
         for method, a in d["accuracy"].items():
@@ -174,7 +177,7 @@ def markdown(out: dict) -> str:
                 x = a[part]
                 cells.append(
                     f"{x['frames']}, {_f(x['median_position_m'])} / {_f(x['median_orientation_deg'])}, "
-                    f"{_f(x['p90_position_m'])}, {_f(x['coverage_2sigma'], 3)}"
+                    f"{_f(x['mean_position_m'])}, {_f(x['p90_position_m'])}, {_f(x['coverage_2sigma'], 3)}"
                 )
             md.append(f"| {method} | {cells[0]} | {cells[1]} |")
         md.append("")
