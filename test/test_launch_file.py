@@ -79,7 +79,9 @@ def test_the_params_file_it_loads_holds_only_declared_parameters(declared):
     assert VAR.match(from_file).group(1) == "params_file"
     assert args["params_file"] == "$(find-pkg-share biloc_ros)/config/localizer.yaml"
     doc = yaml.safe_load((REPO / "config" / "localizer.yaml").read_text())
-    params = doc[NODE_NAME]["ros__parameters"]
+    (key,) = doc  # one entry, and it applies to the node: its name or every node ('/**')
+    assert key in ("/**", NODE_NAME, f"/{NODE_NAME}"), key
+    params = doc[key]["ros__parameters"]
     assert params and set(params) <= set(declared), set(params) - set(declared)
     for name, value in params.items():
         assert value == declared[name], name
