@@ -45,7 +45,7 @@ def _from_ament(name: str) -> str | None:
         return None
     try:
         share = get_package_share_directory(ROS_PACKAGE)
-    except (PackageNotFoundError, ValueError, LookupError):
+    except (PackageNotFoundError, ValueError, LookupError, OSError):  # OSError: AMENT_PREFIX_PATH unset or empty
         return None
     path = os.path.join(share, SHARE_SUBDIR, name)
     return path if os.path.isfile(path) else None
