@@ -1,5 +1,5 @@
 """The shipped default model (biloc_core/default_model, docs/demo-model.md): the resolver, the files' config against
-the code that must reproduce them, and the deploy file localizing the start of the demo drive within its known
+the code that must reproduce them, and the deploy file localizing a stretch of the demo drive within its known
 figure."""
 
 from __future__ import annotations
@@ -25,12 +25,14 @@ from biloc_core.train import cache_settings_from, model_config_from
 
 REPO = Path(__file__).resolve().parents[1]
 HELD_OUT = ("demo", "test_00", "test_01")
-#: the first scans of the demo drive localized with the default settings (K = 8), and the figures measured on them
-#: when the model shipped (docs/demo-model.md, "The shipped-model test"); the bound leaves room for other kernel
-#: paths' rounding only
-SHORT_DRIVE_SCANS = 30
-KNOWN_MEDIAN_M = None
-KNOWN_MEDIAN_DEG = None
+#: the demo drive's first 70 scans are localized with the default settings (K = 8); scans 40-69 (every one passed by
+#: all 7 training drives) are scored against the figures measured when the model shipped, on an AVX-512 core
+#: (docs/demo-model.md, "The shipped-model test": the same as biloc evaluate's K = 8 mean on those frames); the bound
+#: leaves room for other kernel paths' rounding only. The first 40 scans are places one to four training drives passed.
+SHORT_DRIVE_SCANS = 70
+SCORED = slice(40, 70)
+KNOWN_MEDIAN_M = 1.127
+KNOWN_MEDIAN_DEG = 2.625
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +98,7 @@ def short_demo_drive(tmp_path_factory):
     return out / "demo"
 
 
-def test_default_model_localizes_the_start_of_the_demo_drive(short_demo_drive):
+def test_default_model_localizes_a_stretch_of_the_demo_drive(short_demo_drive):
     loc = OnlineLocalizer.from_file(default_model_path(), LocalizerSettings())
     estimates = []
     with open_bag(short_demo_drive) as reader:
@@ -110,7 +112,7 @@ def test_default_model_localizes_the_start_of_the_demo_drive(short_demo_drive):
     q = np.stack([e.q for e in estimates])
     t_gt, q_gt, valid = track.interpolate(np.array([e.stamp_ns for e in estimates]))
     assert valid.all()
-    te, re = pose_errors(t, q, t_gt, q_gt)
+    te, re = pose_errors(t[SCORED], q[SCORED], t_gt[SCORED], q_gt[SCORED])
     assert np.median(te) <= KNOWN_MEDIAN_M * 1.25 + 0.25, np.median(te)
     assert np.median(re) <= KNOWN_MEDIAN_DEG * 1.25 + 0.25, np.median(re)
 
