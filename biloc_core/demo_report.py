@@ -211,8 +211,8 @@ def trajectory_plot(
                 )
             )
             first = False
-    lo = np.minimum(pred.t_gt[:, :2].min(0), np.percentile(pred.t_pred[:, :2], 2, axis=0)) - 30.0
-    hi = np.maximum(pred.t_gt[:, :2].max(0), np.percentile(pred.t_pred[:, :2], 98, axis=0)) + 30.0
+    lo = np.minimum(pred.t_gt[:, :2].min(0), pred.t_pred[:, :2].min(0)) - 20.0  # every estimate in view, the
+    hi = np.maximum(pred.t_gt[:, :2].max(0), pred.t_pred[:, :2].max(0)) + 20.0  # far-off ones too
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
