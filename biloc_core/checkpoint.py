@@ -141,6 +141,7 @@ def save_checkpoint(path: str | os.PathLike, ckpt: Checkpoint) -> None:
     tmp = f"{path}.tmp-{os.getpid()}"
     try:
         save_file(tensors, tmp, metadata=metadata)
+        publish_mode(tmp)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -155,6 +156,15 @@ def save_checkpoint(path: str | os.PathLike, ckpt: Checkpoint) -> None:
             os.close(dfd)
     except OSError:
         pass
+
+
+def publish_mode(path: str | os.PathLike) -> None:
+    """Give a written file the mode an ordinary ``open()`` would (0666 less the umask: 0644 by default).
+    safetensors creates its files 0600, which hides checkpoints and model files from other users of a shared
+    run folder (and from a ROS node running as another user)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o666 & ~mask)
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:

@@ -9,6 +9,7 @@ unknown keys and values of the wrong type raise :class:`~biloc_core.errors.Confi
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import types
 import typing
@@ -70,10 +71,15 @@ class ModelSection:
     """Model preset (``biloc_core.models.registry``) and its overrides; decoder sampling settings: DDIM steps, K
     hypotheses and ``x0_clip`` (c > 0 clamps each DDIM x0 estimate to c training standard deviations and valid
     rotations; 0 = off, DiffLoc; :mod:`biloc_core.diffusion`); ``prediction``: what the denoiser outputs and is
-    trained on, "eps" (the noise, DiffLoc) or "x0" (the pose; carried in the model file)."""
+    trained on, "eps" (the noise, DiffLoc) or "x0" (the pose; carried in the model file).
+
+    ``overrides`` merge into whatever preset is chosen; ``preset_overrides`` maps a preset name to overrides that
+    apply only while that preset is the one chosen (``{diffloc-t: {backbone: {kwargs: {stem: patch}}}}``), so a
+    student picked with ``--set model.preset=biloc-t`` does not inherit the teacher's backbone settings."""
 
     preset: str = "teacher-tiny"
     overrides: dict[str, Any] = field(default_factory=dict)
+    preset_overrides: dict[str, Any] = field(default_factory=dict)
     ddim_steps: int = 10
     hypotheses: int = 1
     x0_clip: float = 0.0
@@ -81,6 +87,30 @@ class ModelSection:
 
     def __post_init__(self) -> None:
         check_prediction(self.prediction)
+        for name, over in self.preset_overrides.items():
+            if not isinstance(over, dict):
+                raise ConfigError(f"model.preset_overrides.{name} must be a mapping of overrides; found {over!r}")
+        if self.ddim_steps < 1 or self.hypotheses < 1:
+            raise ConfigError(
+                f"model.ddim_steps and model.hypotheses must be >= 1; found {self.ddim_steps}, {self.hypotheses}"
+            )
+        if not self.x0_clip >= 0:
+            raise ConfigError(f"model.x0_clip must be >= 0 (0 = off); found {self.x0_clip}")
+
+    def effective_overrides(self) -> dict[str, Any]:
+        """``overrides`` with this preset's ``preset_overrides`` merged over them (nested dicts key by key)."""
+        return deep_merge(self.overrides, self.preset_overrides.get(self.preset) or {})
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    """``base`` with ``over`` merged in: nested dicts merge key by key, other values replace."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
 
 
 #: ``train.loss_weighting`` values: DiffLoc's uniform weight, or the x0-space floor
@@ -221,6 +251,14 @@ class EvalSection:
     pose_frame: str = "base_link"
     batch_size: int = 32
 
+    def __post_init__(self) -> None:
+        if self.hypotheses < 1 or self.batch_size < 1:
+            raise ConfigError(
+                f"eval.hypotheses and eval.batch_size must be >= 1; found {self.hypotheses}, {self.batch_size}"
+            )
+        if self.pose_frame not in POSE_FRAMES:
+            raise ConfigError(f"eval.pose_frame must be one of {POSE_FRAMES}; found {self.pose_frame!r}")
+
 
 @dataclass
 class RunConfig:
@@ -267,7 +305,14 @@ class RunConfig:
             if "=" not in item:
                 raise ConfigError(f"override must look like NAME=VALUE; found {item!r}")
             name, raw = item.split("=", 1)
-            value = yaml.safe_load(raw)
+            try:
+                value = yaml.safe_load(raw)
+            except yaml.YAMLError as err:
+                problem = str(err).splitlines()[0]
+                raise ConfigError(
+                    f"--set {item!r}: the value is not valid YAML ({problem}); quote it as a YAML string, e.g. "
+                    f"{name}='\"...\"', or write lists as [a, b] and mappings as {{key: value}}"
+                ) from err
             keys = name.strip().split(".")
             node = d
             for k in keys[:-1]:
@@ -281,11 +326,84 @@ class RunConfig:
 
 
 def _is_open_dict(keys: list[str]) -> bool:
-    return keys[:2] in (["data", "projection"], ["model", "overrides"]) and len(keys) == 3
+    return keys[:2] in (["data", "projection"], ["model", "overrides"], ["model", "preset_overrides"]) and len(
+        keys
+    ) in (3, 4)
 
 
-def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> RunConfig:
-    """Read a YAML recipe; ``root`` defaults to the file's directory (relative bag paths resolve from it)."""
+#: Dotted names whose values are paths (a string or a list of strings). Inside a recipe file they resolve from the
+#: recipe's ``root``; given on the command line (``--set``) they resolve from the working directory.
+PATH_KEYS = ("root", "data.bags", "data.val_bags", "data.cache_dir", "train.teacher")
+
+
+def cwd_overrides(items: list[str], cwd: str | os.PathLike | None = None) -> list[str]:
+    """Command-line ``NAME=VALUE`` items with the relative paths of :data:`PATH_KEYS` made absolute against ``cwd``
+    (default: the working directory), so ``--set train.teacher=runs/teacher`` means ./runs/teacher whatever the
+    recipe's folder. Other items pass through unchanged (malformed ones are reported by ``with_overrides``)."""
+    base = os.path.abspath(cwd or os.getcwd())
+    out = []
+    for item in items:
+        name, sep, raw = item.partition("=")
+        if not sep or name.strip() not in PATH_KEYS:
+            out.append(item)
+            continue
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            out.append(item)
+            continue
+
+        def absolute(v: Any) -> Any:
+            return os.path.normpath(os.path.join(base, v)) if isinstance(v, str) and v else v
+
+        value = [absolute(v) for v in value] if isinstance(value, list) else absolute(value)
+        out.append(f"{name.strip()}={json.dumps(value)}")
+    return out
+
+
+def splits_overrides(data_dir: str | os.PathLike) -> list[str]:
+    """``data.bags`` / ``data.val_bags`` (absolute) from ``DATA_DIR/splits.yaml``, as ``biloc simulate`` and ``biloc
+    convert`` write it: the train split trains, the validation split (sim-town; none for NCLT / Oxford)
+    validates; test bags are never used in training."""
+    path = os.path.join(os.fspath(data_dir), "splits.yaml")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = yaml.safe_load(fh)
+    except FileNotFoundError as err:
+        raise ConfigError(
+            f"--data {os.fspath(data_dir)!r} holds no splits.yaml; give the folder `biloc simulate --out` or "
+            "`biloc convert ... --out` wrote"
+        ) from err
+    except (OSError, yaml.YAMLError) as err:
+        raise ConfigError(f"cannot read {path!r}: {err}") from err
+    if not isinstance(doc, dict) or not isinstance(doc.get("train"), list) or not doc["train"]:
+        raise ConfigError(f"{path!r} names no training bags (expected a non-empty list under 'train')")
+    base = os.path.abspath(data_dir)
+
+    def bags(split: str) -> list[str]:
+        names = doc.get(split) or []
+        if not isinstance(names, list):
+            raise ConfigError(f"{path!r}: {split!r} must be a list of bag folders; found {names!r}")
+        return [os.path.normpath(os.path.join(base, str(n))) for n in names]
+
+    return [f"data.bags={json.dumps(bags('train'))}", f"data.val_bags={json.dumps(bags('validation'))}"]
+
+
+def load_config(
+    path: str | os.PathLike,
+    overrides: list[str] | None = None,
+    data_dir: str | os.PathLike | None = None,
+    cwd: str | os.PathLike | None = None,
+) -> RunConfig:
+    """Read a YAML recipe; ``root`` defaults to the file's directory (relative paths in the file resolve from it).
+
+    Args:
+        overrides: command-line ``NAME=VALUE`` items; their paths (:data:`PATH_KEYS`) resolve from ``cwd``
+            (default: the working directory), not from the recipe's folder.
+        data_dir: a folder with ``splits.yaml`` (``biloc simulate`` / ``convert`` output) replacing the recipe's
+            ``data.bags`` and ``data.val_bags`` (applied before ``overrides``); unless the recipe sets
+            ``data.cache_dir``, the frame cache goes to ``DATA_DIR/cache``, shared by the runs on that data.
+    """
     try:
         with open(path, encoding="utf-8") as fh:
             d = yaml.safe_load(fh) or {}
@@ -297,7 +415,12 @@ def load_config(path: str | os.PathLike, overrides: list[str] | None = None) -> 
         raise ConfigError(f"recipe {os.fspath(path)!r} must be a mapping; found {type(d).__name__}")
     d.setdefault("root", os.path.dirname(os.path.abspath(path)))
     cfg = RunConfig.from_dict(d)
-    return cfg.with_overrides(overrides) if overrides else cfg
+    items = cwd_overrides(overrides or [], cwd)
+    if data_dir is not None:
+        cache = os.path.abspath(os.path.join(data_dir, "cache"))
+        shared = [] if cfg.data.cache_dir else [f"data.cache_dir={json.dumps(cache)}"]
+        items = splits_overrides(data_dir) + shared + items
+    return cfg.with_overrides(items) if items else cfg
 
 
 def resolve_path(cfg: RunConfig, path: str) -> str:

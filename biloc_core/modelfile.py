@@ -29,6 +29,7 @@ from typing import Any
 
 import torch
 
+from biloc_core.checkpoint import publish_mode
 from biloc_core.errors import BilocError, ModelFileError
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.poses import PoseStats
@@ -178,6 +179,7 @@ def save_model(path: str | os.PathLike, model: Localizer, info: ModelInfo) -> No
     tmp = f"{p}.tmp-{os.getpid()}"
     try:
         save_file(tensors, tmp, metadata=metadata)
+        publish_mode(tmp)
         os.replace(tmp, p)
     finally:
         if os.path.exists(tmp):

@@ -43,7 +43,7 @@ from torch import nn
 
 from biloc_core import modelfile
 from biloc_core.checkpoint import Checkpoint, capture_rng, load_checkpoint, restore_rng, save_checkpoint
-from biloc_core.config import LOSS_WEIGHTINGS, RunConfig, resolve_path
+from biloc_core.config import LOSS_WEIGHTINGS, RunConfig, deep_merge, resolve_path
 from biloc_core.data.cache import CacheSettings, FrameCache, build_cache
 from biloc_core.data.windows import window_indices
 from biloc_core.errors import CacheError, ConfigError, ModelFileError
@@ -68,9 +68,10 @@ POSE_HEAD = "pose_head"  # checkpoint ``extra`` prefix of the training-only pose
 
 
 def model_config_from(cfg: RunConfig) -> ModelConfig:
-    """The registry preset ``model.preset`` with ``model.overrides`` merged in (nested dicts merge key by key)."""
+    """The registry preset ``model.preset`` with ``model.overrides`` and that preset's ``model.preset_overrides``
+    merged in (nested dicts merge key by key)."""
     base = get_config(cfg.model.preset).to_dict()
-    merged = _deep_merge(base, cfg.model.overrides)
+    merged = _deep_merge(base, cfg.model.effective_overrides())
     merged["diffusion"]["ddim_steps"] = cfg.model.ddim_steps
     merged["diffusion"]["hypotheses"] = cfg.model.hypotheses
     merged["diffusion"]["x0_clip"] = cfg.model.x0_clip
@@ -78,13 +79,50 @@ def model_config_from(cfg: RunConfig) -> ModelConfig:
     return ModelConfig.from_dict(merged)
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _deep_merge(out[k], v)
-        else:
-            out[k] = v
+_deep_merge = deep_merge
+
+
+def check_recipe(cfg: RunConfig) -> None:
+    """Everything about a recipe that can be refused before any cache is built: the stage / teacher combination,
+    the model preset and overrides (the model config is built), the sensor preset and projection, and that every
+    training and validation bag and the teacher exist. Raises ConfigError, CacheError or ModelFileError."""
+    tc = cfg.train
+    if not cfg.data.bags:
+        raise ConfigError("no training bags: set data.bags in the recipe, or pass --bags or --data")
+    if cfg.aux.enabled and tc.stage != "student":
+        raise ConfigError("aux.enabled needs train.stage: student")
+    if cfg.aux.enabled and not tc.teacher:
+        raise ConfigError(
+            "the auxiliary objective needs train.teacher (a teacher run directory or checkpoint): "
+            "--set train.teacher=RUN_DIR"
+        )
+    model_config_from(cfg)
+    cache_settings_from(cfg)
+    stop_epoch_for(tc.epochs, cfg.aux.stop_fraction)
+    for what, bags in (("training", cfg.data.bags), ("validation", cfg.data.val_bags)):
+        missing = [p for p in (resolve_path(cfg, b) for b in bags) if not os.path.exists(p)]
+        if missing:
+            raise CacheError(
+                f"{what} bags not found: {missing} (recipe paths resolve from {cfg.root}, command-line paths from "
+                "the working directory)"
+            )
+    if tc.teacher:
+        teacher = resolve_path(cfg, tc.teacher)
+        if not os.path.exists(teacher):
+            raise ModelFileError(f"teacher {teacher!r} does not exist; train the teacher first or fix train.teacher")
+        resolve_checkpoint(teacher)
+
+
+def recipe_warnings(cfg: RunConfig) -> list[str]:
+    """Settings that train but probably not as meant (the CLI prints them): an auxiliary objective whose stop
+    epoch rounds to 0, so its gradient never reaches the backbone."""
+    out = []
+    if cfg.aux.enabled and stop_epoch_for(cfg.train.epochs, cfg.aux.stop_fraction) == 0:
+        out.append(
+            f"aux.stop_fraction {cfg.aux.stop_fraction} of train.epochs {cfg.train.epochs} rounds to epoch 0: the "
+            "auxiliary gradient never reaches the backbone (only its head trains); raise train.epochs or "
+            "aux.stop_fraction"
+        )
     return out
 
 
@@ -654,13 +692,8 @@ def train(
     run = Path(run_dir)
     if bags:
         cfg = cfg.with_overrides([f"data.bags={json.dumps([os.path.abspath(b) for b in bags])}"])
-    if not cfg.data.bags:
-        raise ConfigError("no training bags: set data.bags in the recipe or pass --bags")
+    check_recipe(cfg)
     tc = cfg.train
-    if cfg.aux.enabled and tc.stage != "student":
-        raise ConfigError("aux.enabled needs train.stage: student")
-    if cfg.aux.enabled and not tc.teacher:
-        raise ConfigError("the auxiliary objective needs train.teacher (a teacher run directory or checkpoint)")
     if tc.batch_size % dd.world:
         raise ConfigError(f"train.batch_size {tc.batch_size} is not divisible by {dd.world} ranks")
     ckpt_path = run / CHECKPOINT
@@ -696,6 +729,17 @@ def train(
     t_all, q_all = frame_poses(cache, cfg.data.pose_frame)
     stats = PoseStats.from_translations(frame_poses(plain, cfg.data.pose_frame)[0])  # statistics of the real poses
 
+    # teacher features, before any seeding: computing them (a cold cache builds the teacher, which draws from the
+    # global RNG) must not shift the student's random streams, so a run is the same on a cold or warm cache
+    tf: TeacherFeatures | None = None
+    if cfg.aux.enabled:
+        if dd.main:
+            tf = teacher_features(resolve_path(cfg, tc.teacher), cache, np.unique(windows), device=device)
+        if dd.world > 1:
+            dist.barrier()
+        if not dd.main:
+            tf = teacher_features(resolve_path(cfg, tc.teacher), cache, np.unique(windows), device=device)
+
     # model
     torch.manual_seed(tc.seed)
     mcfg = model_config_from(cfg)
@@ -707,14 +751,7 @@ def train(
     q_t = torch.from_numpy(q_all.astype(np.float32))
 
     aux = None
-    tf: TeacherFeatures | None = None
-    if cfg.aux.enabled:
-        if dd.main:
-            tf = teacher_features(resolve_path(cfg, tc.teacher), cache, np.unique(windows), device=device)
-        if dd.world > 1:
-            dist.barrier()
-        if not dd.main:
-            tf = teacher_features(resolve_path(cfg, tc.teacher), cache, np.unique(windows), device=device)
+    if tf is not None:
         a = cfg.aux
         aux = AuxiliaryObjective(
             model.feature_dim,
@@ -748,9 +785,15 @@ def train(
     start_epoch, global_step, best = 0, 0, math.inf
     if resume and ckpt_path.exists():
         ck = load_checkpoint(ckpt_path)
-        changed = _config_diff(ck.config, cfg.to_dict())
+        changed = _config_diff(_comparable(ck.config), _comparable(cfg.to_dict()))
         if changed:
-            raise ConfigError(f"{run} was started with another recipe; changed values: {changed}")
+            hint = (
+                "; a run is not extended in place (its learning-rate schedule spans train.epochs): train a new run "
+                "into another --out with the larger train.epochs"
+                if any(c.startswith("train.epochs:") for c in changed)
+                else "; resume with the recipe and --set values it was started with, or pick another --out"
+            )
+            raise ConfigError(f"{run} was started with another recipe; changed values: {changed}{hint}")
         model.load_state_dict(ck.model)
         if aux is not None:
             aux.load_state_dict(ck.aux)
@@ -915,6 +958,19 @@ def _prefixed(sd: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tenso
 
 def _unprefixed(sd: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
     return {k[len(prefix) + 1 :]: v for k, v in sd.items() if k.startswith(prefix + ".")}
+
+
+def _comparable(d: dict) -> dict:
+    """A config dict with ``model.overrides`` as the chosen preset gets them (``preset_overrides`` merged in), so a
+    run started before a recipe moved its overrides into ``model.preset_overrides`` still resumes."""
+    d = dict(d)
+    m = d.get("model")
+    if isinstance(m, dict):
+        m = dict(m)
+        per_preset = m.pop("preset_overrides", None) or {}
+        m["overrides"] = deep_merge(m.get("overrides") or {}, per_preset.get(m.get("preset")) or {})
+        d["model"] = m
+    return d
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:

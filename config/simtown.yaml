@@ -1,19 +1,23 @@
 # sim-town `standard` on this 2-core CPU: the paper's recipe scaled down (the CPU recipe).
 #
 #   biloc simulate --preset standard --out data/simtown-standard        # bags + splits.yaml (never committed)
-#   biloc train --config config/simtown.yaml --out runs/sim_teacher      # the real-valued teacher
-#   biloc train --config config/simtown.yaml --out runs/sim_bhvit \
-#       --set train.stage=student --set model.preset=bhvit-t --set model.overrides={}
-#   biloc train --config config/simtown.yaml --out runs/sim_biloc \
-#       --set train.stage=student --set model.preset=biloc-t --set model.overrides={} \
-#       --set aux.enabled=true --set train.teacher=runs/sim_teacher
-#   biloc evaluate --model runs/sim_biloc --bags data/simtown-standard/test_0{0,1,2,3} --out eval/sim_biloc
+#   biloc train --config config/simtown.yaml --data data/simtown-standard --out runs/sim_teacher   # the teacher
+#   biloc train --config config/simtown.yaml --data data/simtown-standard --out runs/sim_bhvit \
+#       --set train.stage=student --set model.preset=bhvit-t
+#   biloc train --config config/simtown.yaml --data data/simtown-standard --out runs/sim_biloc \
+#       --set train.stage=student --set model.preset=biloc-t --set aux.enabled=true --set train.teacher=runs/sim_teacher
+#   biloc evaluate --model runs/sim_biloc --bags data/simtown-standard/test_00 data/simtown-standard/test_01 \
+#       --out eval/sim_biloc
+#
+# --data DIR reads DIR/splits.yaml (the train and validation drives; without it, data.bags below, which resolve from
+# this file's folder). Command-line paths resolve from the working directory.
 #
 # How and why it is scaled down (paper: batch 50, 200 epochs of ~100k-157k frames, ViT-S-sized models, one GPU):
 # - models: the CPU-scale presets (`<name>-t`: every width x 1/8, every depth x 1/2, the same factors for all
 #   presets so relative costs stay as in Table 1). The teacher's full-resolution ConvStem dominates its cost on a
 #   CPU (diffloc-t: 1.2 windows/s against 3.1 windows/s with the patch stem, docs/BENCHMARKS.md), so the sim-town
-#   teacher uses the patch stem (`model.overrides` below; students reset it with --set model.overrides={}).
+#   teacher uses the patch stem (`model.preset_overrides` below: it applies to diffloc-t only, so a student
+#   chosen with --set model.preset=... keeps its preset's own backbone).
 # - data: sim-town standard holds ~2,400 training frames (4 drives, every 4th sweep: 0.4 s apart), 50-80x fewer
 #   than Oxford/NCLT, so one epoch is ~150 steps of 16 windows instead of ~2,000 steps of 50.
 # - batch 16 instead of 50: on a small data set a smaller batch gives more optimizer steps per epoch; the learning
@@ -24,7 +28,7 @@
 #   The teacher at ~3 windows/s needs ~11 min per epoch: give it --set train.epochs=8 (or two sessions with
 #   --resume) - the experiment script sizes this; every run resumes after a kill.
 # - fp32: bf16 autocast is SLOWER on this CPU (no AVX-512 BF16 / AMX): 0.4-0.6x (docs/BENCHMARKS.md).
-# - validation on the two validation drives (another drive seed), never on the test drives.
+# - validation on the validation drive (another drive seed), never on the test drives.
 # - the decoder must be made to use the frame feature (docs/training.md, "Making the decoder use the scan"): the
 #   8-epoch pilot teacher of DiffLoc's plain recipe decoded the same poses from shuffled features as from the
 #   right ones, and its features retrieved no better than chance. So: feature_standardisation (the decoder sees
@@ -38,15 +42,15 @@ name: simtown
 data:
   bags: [../data/simtown-standard/train_00, ../data/simtown-standard/train_01,
          ../data/simtown-standard/train_02, ../data/simtown-standard/train_03]
-  val_bags: [../data/simtown-standard/val_00, ../data/simtown-standard/val_01]
+  val_bags: [../data/simtown-standard/val_00]
   cloud_topic: /velodyne_points
   pose_topic: /ground_truth
   sensor: hdl32e                     # sim-town ray-casts an HDL-32E: ring rows
   pose_frame: base_link
 model:
   preset: diffloc-t
-  overrides:
-    backbone: {kwargs: {stem: patch}}
+  preset_overrides:
+    diffloc-t: {backbone: {kwargs: {stem: patch}}}
   ddim_steps: 10
   hypotheses: 1
   x0_clip: 3.0                       # DDIM x0 clamp (3 training stds; rotations kept valid): see below

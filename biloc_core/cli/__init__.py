@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from biloc_core.errors import BilocError
 
-# (name, module under biloc_core.cli, one-line help). Each module defines
-# ``add_arguments(parser)`` and ``run(args) -> int``.
+# (name, module under biloc_core.cli, one-line help). Each module defines ``add_arguments(parser)`` and
+# ``run(args) -> int``, and optionally ``EPILOG`` (help examples), ``INTERRUPTED`` (how to continue after Ctrl-C: a
+# text or a function of the arguments) and ``NESTED`` (the dest of a nested choice, named in error lines). Errors
+# are handled once, in :func:`main`, for every subcommand.
 SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("info", "info", "what a bag holds and how its clouds project"),
     ("simulate", "simulate", "sim-town: a simulated HDL-32E district written as ROS 2 bags + splits.yaml"),
@@ -68,20 +71,71 @@ def build_parser() -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
         module.add_arguments(p)
-        p.set_defaults(_run=module.run)
+        p.set_defaults(
+            _run=module.run,
+            _interrupted=getattr(module, "INTERRUPTED", None),
+            _nested=getattr(module, "NESTED", None),
+        )
     return parser
 
 
+#: OSErrors that a path given by the user explains (a missing file, a folder where a file is expected or the
+#: reverse, no permission): reported as one line, not a traceback. Other exceptions are bugs and keep theirs.
+PATH_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+DEFAULT_INTERRUPTED = "nothing half-written was kept; run the same command again"
+
+
+def _command_name(args: argparse.Namespace) -> str:
+    """``train``, or ``convert nclt`` / ``experiment paper`` where the module names its nested choice (``NESTED``)."""
+    nested = getattr(args, "_nested", None)
+    sub = getattr(args, nested, None) if nested else None
+    return f"{args.command} {sub}" if isinstance(sub, str) else args.command
+
+
+def _path_error_text(err: OSError) -> str:
+    what = {
+        FileNotFoundError: "does not exist",
+        FileExistsError: "already exists",
+        IsADirectoryError: "is a folder where a file is expected",
+        NotADirectoryError: "is a file (or under one) where a folder is expected",
+        PermissionError: "cannot be accessed (permission denied)",
+    }.get(type(err), err.strerror or str(err))
+    if err.filename is None:
+        return f"{err}; check the paths given"
+    where = repr(os.fspath(err.filename))
+    if err.filename2 is not None:
+        where += f" -> {os.fspath(err.filename2)!r}"
+    return f"{where} {what}; check the path given"
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; the exit status.
+
+    Every subcommand gets the same handling: a :class:`~biloc_core.errors.BilocError` (bad input the library
+    detected) or a path error (:data:`PATH_ERRORS`) prints ``biloc CMD: error: MESSAGE`` and exits 2; Ctrl-C prints
+    ``biloc CMD: interrupted; HOW TO CONTINUE`` (the module's ``INTERRUPTED`` text, or a function of the arguments
+    returning it) and exits 130; a closed stdout pipe exits quietly. Any other exception is a bug and keeps its
+    traceback.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
+    name = _command_name(args)
     try:
         return int(args._run(args) or 0)
     except BilocError as err:
-        print(f"biloc {args.command}: error: {err}", file=sys.stderr)
+        print(f"biloc {name}: error: {err}", file=sys.stderr)
         return 2
+    except PATH_ERRORS as err:
+        print(f"biloc {name}: error: {_path_error_text(err)}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # `biloc info ... | head`
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
-        print(f"biloc {args.command}: interrupted", file=sys.stderr)
+        hint = getattr(args, "_interrupted", None) or DEFAULT_INTERRUPTED
+        text = hint(args) if callable(hint) else hint
+        print(f"\nbiloc {name}: interrupted; {text}", file=sys.stderr)
         return 130
 
 
