@@ -410,7 +410,7 @@ def load_config(
     except OSError as err:
         raise ConfigError(f"cannot read recipe {os.fspath(path)!r}: {err}") from err
     except yaml.YAMLError as err:
-        raise ConfigError(f"recipe {os.fspath(path)!r} is not valid YAML: {err}") from err
+        raise ConfigError(f"recipe {os.fspath(path)!r} is not valid YAML: {' '.join(str(err).split())}") from err
     if not isinstance(d, dict):
         raise ConfigError(f"recipe {os.fspath(path)!r} must be a mapping; found {type(d).__name__}")
     d.setdefault("root", os.path.dirname(os.path.abspath(path)))

@@ -15,6 +15,7 @@ and the diffusion settings are unchanged.
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -247,24 +248,29 @@ def build_backbone(cfg: BackboneConfig, in_channels: int = 5, image_hw: tuple[in
     if "windows" in kwargs:
         kwargs["windows"] = tuple(tuple(w) for w in kwargs["windows"])
     kwargs.update(in_channels=in_channels, image_hw=tuple(image_hw))
+    if cfg.kind == "teacher":
+        from biloc_core.models.teacher import TeacherEncoder as cls
+    elif cfg.kind == "reactnet_vit":
+        from biloc_core.models.reactnet_vit import ReActNetViT as cls
+    elif cfg.kind == "binaryvit":
+        from biloc_core.models.binaryvit import BinaryViT as cls
+    else:
+        from biloc_core.models.bhvit import BHViT as cls
+    params = inspect.signature(cls.__init__).parameters
+    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        accepted = sorted(n for n in params if n not in ("self", "in_channels", "image_hw"))
+        unknown = sorted(set(kwargs) - set(params))
+        if unknown:
+            raise ConfigError(
+                f"backbone {cfg.kind!r} ({cls.__name__}) takes no argument {', '.join(map(repr, unknown))} (set in "
+                f"backbone.kwargs, e.g. by model.overrides); it takes {accepted}"
+            )
     try:
-        if cfg.kind == "teacher":
-            from biloc_core.models.teacher import TeacherEncoder
-
-            return TeacherEncoder(**kwargs)
-        if cfg.kind == "reactnet_vit":
-            from biloc_core.models.reactnet_vit import ReActNetViT
-
-            return ReActNetViT(**kwargs)
-        if cfg.kind == "binaryvit":
-            from biloc_core.models.binaryvit import BinaryViT
-
-            return BinaryViT(**kwargs)
-        from biloc_core.models.bhvit import BHViT
-
-        return BHViT(**kwargs)
+        return cls(**kwargs)
     except TypeError as err:
-        raise ConfigError(f"backbone {cfg.kind!r} does not accept the arguments {sorted(kwargs)}: {err}") from err
+        raise ConfigError(
+            f"backbone {cfg.kind!r} ({cls.__name__}) cannot be built from {sorted(kwargs)}: {err}"
+        ) from err
 
 
 def build_model(cfg: ModelConfig) -> Localizer:
