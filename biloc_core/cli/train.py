@@ -76,11 +76,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from biloc_core.checkpoint import read_metadata
+    from biloc_core.checkpoint import CHECKPOINT, read_metadata
     from biloc_core.cli.progress import progress_bar
     from biloc_core.config import load_config
     from biloc_core.errors import ConfigError
-    from biloc_core.train import CHECKPOINT, recipe_warnings, train
+    from biloc_core.train import recipe_warnings, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
