@@ -17,6 +17,8 @@ import argparse
 import json
 import sys
 
+from biloc_core.cli.argtypes import positive_float, positive_int
+
 EPILOG = """\
 examples:
   biloc bench kernels                         # table: per-layer times, totals, speed-ups, fraction of peak
@@ -34,10 +36,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="biloc", help="kernels: preset whose binary layers are timed (biloc)")
     parser.add_argument("--presets", nargs="+", default=["biloc"], help="model: student presets (default biloc)")
     parser.add_argument("--real-preset", default="diffloc", help="model: the real-valued preset (default diffloc)")
-    parser.add_argument("-k", "--hypotheses", type=int, default=8, help="model: K on the node's basis (default 8)")
-    parser.add_argument("--steps", type=int, default=None, help="DDIM steps of the decode (default: the preset's)")
-    parser.add_argument("--repeats", type=int, default=5, help="timing rounds per layer; the best is kept (default 5)")
-    parser.add_argument("--min-time", type=float, default=0.02, help="seconds per timing round (default 0.02)")
+    parser.add_argument(
+        "-k", "--hypotheses", type=positive_int, default=8, help="model: K on the node's basis (default 8)"
+    )
+    parser.add_argument(
+        "--steps", type=positive_int, default=None, help="DDIM steps of the decode (default: the preset's)"
+    )
+    parser.add_argument(
+        "--repeats", type=positive_int, default=5, help="timing rounds per layer; the best is kept (default 5)"
+    )
+    parser.add_argument("--min-time", type=positive_float, default=0.02, help="seconds per timing round (default 0.02)")
     parser.add_argument(
         "--unfused", action="store_true", help="model: also time the deploy runtime without its runtime fusion"
     )

@@ -12,6 +12,8 @@ import argparse
 import json
 import sys
 
+from biloc_core.cli.argtypes import positive_int
+
 EPILOG = """\
 examples:
   biloc complexity                           # table of every preset (paper scale and CPU scale)
@@ -23,7 +25,7 @@ examples:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--presets", nargs="+", metavar="NAME", help="presets to measure (default: all)")
-    parser.add_argument("--steps", type=int, default=10, help="DDIM steps per window (default 10, Oxford)")
+    parser.add_argument("--steps", type=positive_int, default=10, help="DDIM steps per window (default 10, Oxford)")
     parser.add_argument(
         "--device", choices=("auto", "cpu", "meta"), default="auto", help="where the counting forward runs"
     )

@@ -10,24 +10,43 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from typing import Any
 
-EPILOG = """\
-examples:
-  biloc convert nclt --root ~/nclt --split train --split test --out bags/nclt
-  biloc convert nclt --root ~/nclt --date 2012-01-22 --out bags/nclt --source hits
-  biloc convert oxford --root ~/oxford --split all --out bags/oxford
-  biloc convert oxford --root ~/oxford --sequence 2019-01-11-14-02-26 --out bags/oxford \\
-      --extrinsics ~/robotcar-dataset-sdk/extrinsics --format png
-  biloc convert bag --src nclt2ros_2012-01-22.bag --out bags/nclt_community/2012-01-22
-"""
+from biloc_core.cli.argtypes import positive_float
+
+#: ``--help`` examples of each nested command (``biloc convert nclt --help``); ``biloc convert --help`` shows all.
+EXAMPLES = {
+    "nclt": [
+        "biloc convert nclt --root ~/nclt --split train --split test --out bags/nclt",
+        "biloc convert nclt --root ~/nclt --date 2012-01-22 --out bags/nclt --source hits",
+    ],
+    "oxford": [
+        "biloc convert oxford --root ~/oxford --split all --out bags/oxford",
+        "biloc convert oxford --root ~/oxford --sequence 2019-01-11-14-02-26 --out bags/oxford \\\n"
+        "      --extrinsics ~/robotcar-dataset-sdk/extrinsics --format png",
+    ],
+    "bag": ["biloc convert bag --src nclt2ros_2012-01-22.bag --out bags/nclt_community/2012-01-22"],
+}
+
+
+def examples(*names: str) -> str:
+    """The ``examples:`` epilog of the nested commands ``names``."""
+    return "examples:\n" + "".join(f"  {line}\n" for n in names for line in EXAMPLES[n])
+
+
+EPILOG = examples(*EXAMPLES)
+NESTED = "dataset"
+INTERRUPTED = (
+    "complete bags keep their names, the one being written never gets its name (it is written as NAME.partial); "
+    "run the same command again to continue (complete bags are skipped)"
+)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="rosbag2 storage (sqlite3)")
     p.add_argument("--overwrite", action="store_true", help="rewrite bags that already exist in OUT")
     p.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,6 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "nclt",
         help="NCLT velodyne_sync (or velodyne_hits.bin) + groundtruth_<date>.csv",
         formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("nclt"),
     )
     n.add_argument("--root", required=True, help="folder holding velodyne_data/ and ground_truth/ (or date folders)")
     n.add_argument("--date", action="append", default=[], help="a date, e.g. 2012-01-22 (repeatable)")
@@ -53,13 +73,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="sync",
         help="velodyne_sync scans (default, what the papers use) or velodyne_hits.bin revolutions",
     )
-    n.add_argument("--max-gap", type=float, default=0.25, help="largest ground-truth gap interpolated over (s)")
+    n.add_argument(
+        "--max-gap", type=positive_float, default=0.25, help="largest ground-truth gap interpolated over (s)"
+    )
     _common(n)
 
     o = sub.add_parser(
         "oxford",
         help="Oxford Radar RobotCar velodyne (.png / .bin) + gps/ins.csv",
         formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("oxford"),
     )
     o.add_argument("--root", required=True, help="folder holding <seq>-radar-oxford-10k/ (or <seq>/) folders")
     o.add_argument("--sequence", action="append", default=[], help="e.g. 2019-01-11-14-02-26 (repeatable)")
@@ -88,13 +111,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="write .bin scans without rings instead of recovering them from elevation",
     )
-    o.add_argument("--max-gap", type=float, default=0.25, help="largest INS gap interpolated over (s)")
+    o.add_argument("--max-gap", type=positive_float, default=0.25, help="largest INS gap interpolated over (s)")
     _common(o)
 
     b = sub.add_parser(
         "bag",
         help="a community bag (ROS 1 or 2; fields i, l) -> XYZIRT ROS 2 bag",
         formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples("bag"),
     )
     b.add_argument("--src", required=True, help="ROS 1 .bag or ROS 2 bag folder")
     b.add_argument("--out", required=True, help="ROS 2 bag folder to create")
@@ -129,15 +153,14 @@ def _table(rows: list[dict[str, Any]]) -> str:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from tqdm import tqdm
-
+    from biloc_core.cli.progress import progress_bar
     from biloc_core.datasets import common, splits
     from biloc_core.errors import BilocError
 
     if args.dataset == "bag":
         from biloc_core.datasets.community import normalise_bag
 
-        with tqdm(desc=Path(args.src).name, unit="msg", file=sys.stderr) as bar:
+        with progress_bar(args.no_progress, desc=Path(args.src).name, unit="msg") as bar:
             s = normalise_bag(
                 args.src,
                 args.out,
@@ -172,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
                     bin_rings=not args.no_bin_rings,
                     max_gap_s=args.max_gap,
                 )
-            with tqdm(total=len(plan.stamps_ns), desc=name, unit="scan", file=sys.stderr) as bar:
+            with progress_bar(args.no_progress, total=len(plan.stamps_ns), desc=name, unit="scan") as bar:
                 common.write_plan(
                     plan, out, summary, storage=args.storage, overwrite=args.overwrite, progress=bar.update
                 )

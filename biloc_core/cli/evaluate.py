@@ -12,6 +12,9 @@ calibration.json, predictions/<bag>.npz|csv and plots/ (trajectories, error CDF)
 from __future__ import annotations
 
 import argparse
+import os
+
+from biloc_core.cli.argtypes import nonnegative_float, positive_float, positive_int
 
 EPILOG = """\
 examples:
@@ -20,6 +23,35 @@ examples:
   biloc evaluate --model deploy/biloc.safetensors --bags nclt/2012-02-12 --frame sensor --out eval/nclt
 """
 
+#: What an evaluation writes into OUT (the frame cache, OUT/cache, is not among them: it is reused).
+RESULT_ENTRIES = ("results.json", "results.md", "table.json", "calibration.json", "predictions", "plots")
+
+INTERRUPTED = "the frame cache built so far is kept; run the same command again (it reuses the cache)"
+
+
+def clear_evaluation(out: str, overwrite: bool) -> bool:
+    """Refuse an OUT holding another evaluation (its results.json) unless ``overwrite``; with it, remove what an
+    evaluation wrote (:data:`RESULT_ENTRIES`), so no predictions or plots of other bags stay beside the new ones.
+    True when something was removed."""
+    import shutil
+
+    from biloc_core.errors import ConfigError
+
+    if not os.path.exists(os.path.join(out, "results.json")):
+        return False
+    if not overwrite:
+        raise ConfigError(
+            f"--out {out!r} already holds an evaluation (results.json); choose another --out, or pass --overwrite "
+            "to replace it"
+        )
+    for name in RESULT_ENTRIES:
+        path = os.path.join(out, name)
+        if os.path.isdir(path):
+            shutil.rmtree(path)
+        elif os.path.exists(path):
+            os.remove(path)
+    return True
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -27,34 +59,50 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--bags", nargs="+", required=True, help="test bags (one sequence each)")
     p.add_argument("--train-bags", nargs="+", default=None, help="training bags (seen/novel split and baselines)")
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("-k", "--hypotheses", type=int, default=None, help="K hypotheses per window (default: model's)")
-    p.add_argument("--steps", type=int, default=None, help="DDIM steps (default: the model's)")
+    p.add_argument("--out", required=True, help="output directory (must not hold another evaluation)")
     p.add_argument(
-        "--x0-clip", type=float, default=None, help="DDIM x0 clamp in training stds (default: the model's; 0 = off)"
+        "--overwrite",
+        action="store_true",
+        help="replace the evaluation already in --out (its tables, predictions and plots; the frame cache is kept)",
+    )
+    p.add_argument(
+        "-k", "--hypotheses", type=positive_int, default=None, help="K hypotheses per window (default: model's)"
+    )
+    p.add_argument("--steps", type=positive_int, default=None, help="DDIM steps (default: the model's)")
+    p.add_argument(
+        "--x0-clip",
+        type=nonnegative_float,
+        default=None,
+        help="DDIM x0 clamp in training stds (default: the model's; 0 = off)",
     )
     p.add_argument("--frame", choices=("base_link", "sensor"), default="base_link", help="pose frame scored")
     p.add_argument("--cache-dir", default=None, help="frame cache directory (default OUT/cache)")
-    p.add_argument("--seen-radius", type=float, default=5.0, help="seen/novel radius in metres")
-    p.add_argument("--seen-heading", type=float, default=30.0, help="seen/novel heading tolerance in degrees")
+    p.add_argument("--seen-radius", type=positive_float, default=5.0, help="seen/novel radius in metres")
+    p.add_argument("--seen-heading", type=positive_float, default=30.0, help="seen/novel heading tolerance in degrees")
     p.add_argument("--seed", type=int, default=0, help="seed of the diffusion samples")
-    p.add_argument("--batch-size", type=int, default=32, help="frames / windows per forward pass")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="frames / windows per forward pass")
     p.add_argument("--cloud-topic", default=None)
     p.add_argument("--pose-topic", default=None)
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
     p.add_argument("--device", default="cpu", help="cpu, cuda or auto")
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
+    import sys
 
     import torch
 
+    from biloc_core.cli.outputs import output_folder
     from biloc_core.evaluate import evaluate_model, markdown_table
+    from biloc_core.inference.loader import file_format, resolve_checkpoint
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    output_folder(args.out)
+    file_format(resolve_checkpoint(args.model))  # a missing or unreadable model is refused before OUT is touched
+    if clear_evaluation(args.out, args.overwrite):
+        print(f"biloc evaluate: replaced the evaluation in {args.out} (--overwrite)", file=sys.stderr)
     ev = evaluate_model(
         args.model,
         args.bags,

@@ -15,31 +15,58 @@ from __future__ import annotations
 
 import argparse
 
-EPILOG = """\
-examples:
-  biloc experiment paper --preset standard --out exp/standard --dry-run     # the plan: done / partial / pending
-  biloc experiment paper --preset standard --out exp/standard               # run (again after a kill: resumes)
-  biloc experiment paper --preset standard --out exp/standard --only teacher bhvit_s0   # pilot part only
-  biloc experiment paper --preset standard --out exp/standard --ablation --only biloc_l1_0.4_l2_0.05
-  biloc experiment results --out exp/standard --markdown docs/RESULTS.md
-"""
+from biloc_core.cli.argtypes import positive_int
+
+#: ``--help`` examples of each action (``biloc experiment paper --help``); ``biloc experiment --help`` shows all.
+EXAMPLES = {
+    "paper": [
+        "biloc experiment paper --preset standard --out exp/standard --dry-run   # the plan: done / partial / pending",
+        "biloc experiment paper --preset standard --out exp/standard             # run (again after a kill: resumes)",
+        "biloc experiment paper --preset standard --out exp/standard --only teacher bhvit_s0   # pilot part only",
+        "biloc experiment paper --preset standard --out exp/standard --ablation --only biloc_l1_0.4_l2_0.05",
+    ],
+    "results": ["biloc experiment results --out exp/standard --markdown docs/RESULTS.md"],
+}
+
+
+def examples(*names: str) -> str:
+    """The ``examples:`` epilog of the actions ``names``."""
+    return "examples:\n" + "".join(f"  {line}\n" for n in names for line in EXAMPLES[n])
+
+
+EPILOG = examples(*EXAMPLES)
+NESTED = "action"
+INTERRUPTED = (
+    "finished steps are kept and the interrupted training run resumes from its last checkpoint; run the same "
+    "command again to continue"
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    a = sub.add_parser("paper", help="plan / run the comparison (resumable)")
+    a = sub.add_parser(
+        "paper",
+        help="plan / run the comparison (resumable)",
+        epilog=examples("paper"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     a.add_argument("--preset", choices=("tiny", "small", "standard"), default="standard", help="sim-town preset")
     a.add_argument("--out", required=True, help="experiment directory")
-    a.add_argument("--seeds", type=int, default=3, help="seeds of the BHViT / BiLoc pair")
+    a.add_argument("--seeds", type=positive_int, default=3, help="seeds of the BHViT / BiLoc pair")
     a.add_argument("--only", nargs="+", default=None, metavar="NAME", help="these runs / steps (and dependencies)")
     a.add_argument("--ablation", action="store_true", help="also the lambda1 / lambda2 ablation runs")
     a.add_argument("--dry-run", action="store_true", help="print the plan and what is done / pending; run nothing")
     a.add_argument("--force", action="store_true", help="go on after a failed pilot")
     a.add_argument("--config", default=None, help="base recipe (default: config/simtown.yaml of this checkout)")
     a.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="override for every run")
-    a.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    a.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
     a.add_argument("--no-progress", action="store_true", help="no progress bars")
-    r = sub.add_parser("results", help="rebuild the results markdown from the stored predictions")
+    r = sub.add_parser(
+        "results",
+        help="rebuild the results markdown from the stored predictions",
+        epilog=examples("results"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     r.add_argument("--out", required=True, help="experiment directory")
     r.add_argument("--markdown", default=None, help="markdown file to write (default DIR/RESULTS.md)")
     r.add_argument("--no-costs", action="store_true", help="leave out the cost table (it builds every model)")

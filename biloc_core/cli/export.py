@@ -27,12 +27,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from biloc_core.cli.outputs import output_file
     from biloc_core.complexity import count_params
+    from biloc_core.deploy import FORMAT as DEPLOY_FORMAT
     from biloc_core.deploy import export_deploy
+    from biloc_core.errors import ModelFileError
     from biloc_core.inference import load_localizer as load_model
+    from biloc_core.inference.loader import file_format, resolve_checkpoint
 
     torch.set_num_threads(1)
-    model, info = load_model(args.checkpoint)
+    output_file(args.out)
+    source = resolve_checkpoint(args.checkpoint)
+    if file_format(source) == DEPLOY_FORMAT:
+        raise ModelFileError(
+            f"{source!r} is already a deploy file (biloc-deploy/1); export reads a training checkpoint, a run folder "
+            "or a model file. A deploy file is used as it is: biloc evaluate --model accepts it"
+        )
+    model, info = load_model(source)
     size = export_deploy(model, info, args.out)
     params = count_params(model)
     memory = (32 * sum(params.real.values()) + sum(params.binary.values())) / 8

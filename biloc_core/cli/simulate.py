@@ -11,31 +11,42 @@ seeds give byte-identical bags. Presets: tiny (tests, ~20 s), small (demo, a few
 from __future__ import annotations
 
 import argparse
-import sys
 import time
+
+from biloc_core.cli.argtypes import positive_int
 
 EPILOG = """\
 examples:
   biloc simulate --preset tiny --out /tmp/simtown_tiny
+  biloc simulate --preset tiny --out /tmp/simtown_tiny --overwrite          # write it again (after a Ctrl-C)
   biloc simulate --preset standard --out data/simtown --seed 3
   biloc simulate --preset standard --out data/simtown_new_drives --world-seed 3 --drive-seed 11
   biloc simulate --preset small --out /tmp/demo --storage mcap --preview
   biloc simulate --preset standard --out /tmp/speed --drives train_00 --max-scans 100   # measure scans/s
 """
 
+INTERRUPTED = (
+    "the bags finished so far are complete and the one being written was removed (splits.yaml is written last); "
+    "run the same command plus --overwrite, or choose a new --out"
+)
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from biloc_core.sim.presets import SIM_PRESETS
 
     p.add_argument("--preset", choices=sorted(SIM_PRESETS), default="tiny", help="how much to generate")
-    p.add_argument("--out", required=True, help="output directory (created; must not hold a splits.yaml yet)")
+    p.add_argument(
+        "--out", required=True, help="output directory (created; must not hold a dataset yet unless --overwrite)"
+    )
     p.add_argument("--seed", type=int, default=0, help="world seed and drive seed (default 0)")
     p.add_argument("--world-seed", type=int, default=None, help="district seed (default: --seed)")
     p.add_argument("--drive-seed", type=int, default=None, help="train/test drives seed (default: --seed)")
     p.add_argument("--validation-seed", type=int, default=None, help="validation drives seed (default: drive seed + 1)")
     p.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="rosbag2 storage plugin")
     p.add_argument("--drives", nargs="+", default=None, help="only these drives (e.g. train_00 test_01)")
-    p.add_argument("--max-scans", type=int, default=None, help="at most this many scans per drive (measurements)")
+    p.add_argument(
+        "--max-scans", type=positive_int, default=None, help="at most this many scans per drive (measurements)"
+    )
     p.add_argument("--preview", action="store_true", help="also write OUT/preview_map.png and OUT/preview_scans.png")
     p.add_argument(
         "--stats",
@@ -43,27 +54,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="read the bags back: range-image channel mean/std as DiffLoc computes them (vs Oxford / NCLT), "
         "per-ring elevations vs the HDL-32E table, points per scan",
     )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace a dataset or drive bags already in --out (none are kept)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from tqdm import tqdm
-
+    from biloc_core.cli.progress import progress_bar
     from biloc_core.sim.generate import generate
     from biloc_core.sim.presets import get_sim_preset
 
     preset = get_sim_preset(args.preset)
     world_seed = args.seed if args.world_seed is None else args.world_seed
     drive_seed = args.seed if args.drive_seed is None else args.drive_seed
-    bar: list[tqdm] = []
+    bar: list = []
 
     def on_plans(plans: list) -> None:
         total = sum(
             len(p.sweep_starts) if args.max_scans is None else min(args.max_scans, len(p.sweep_starts)) for p in plans
         )
-        bar.append(tqdm(total=total, unit="scan", disable=args.no_progress, file=sys.stderr, dynamic_ncols=True))
+        bar.append(progress_bar(args.no_progress, total=total, unit="scan"))
 
     def on_scan(name: str, i: int, n: int) -> None:
         bar[0].set_description(name)
@@ -81,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         max_scans=args.max_scans,
         on_scan=on_scan,
         on_plans=on_plans,
+        overwrite=args.overwrite,
     )
     if bar:
         bar[0].close()

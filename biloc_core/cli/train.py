@@ -77,15 +77,14 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from biloc_core.checkpoint import CHECKPOINT, read_metadata
+    from biloc_core.cli.outputs import output_folder
     from biloc_core.cli.progress import progress_bar
     from biloc_core.config import load_config
-    from biloc_core.errors import ConfigError
     from biloc_core.train import recipe_warnings, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise ConfigError(f"--out {args.out!r} is a file; give a folder for the run")
+    output_folder(args.out)
     cfg = load_config(args.config, args.set, data_dir=args.data)
     for text in recipe_warnings(cfg):
         print(f"biloc train: warning: {text}", file=sys.stderr)

@@ -57,22 +57,58 @@ def normalise_bag(
         progress: called with 1 per message handled.
 
     Raises:
-        DatasetError / BagError: unreadable source, existing destination without ``overwrite``, bad laser ids.
+        DatasetError / BagError: unreadable source, a source without a PointCloud2 topic, an existing destination
+            without ``overwrite``, bad laser ids.
+
+    The bag is written as ``<dst>.partial`` and renamed when complete: an interrupted run leaves no half bag under
+    ``dst`` (and the next run removes the ``.partial`` folder).
     """
-    from biloc_core.bags.messages import POINTCLOUD2, stamp_to_ns, typestore
-    from biloc_core.bags.reader import open_bag
-    from biloc_core.bags.writer import BagWriter
-    from biloc_core.datasets.common import Scan, write_scan
-    from biloc_core.pointcloud import decode_pointcloud2
+    from biloc_core.bags.messages import POINTCLOUD2, typestore
+    from biloc_core.bags.reader import describe_topics, open_bag, topics_of_type
 
     dst = Path(dst)
     summary = ConversionSummary(name=dst.name, bag=str(dst))
     if dst.exists():
         if not overwrite:
             raise DatasetError(f"destination {dst} exists; remove it or pass --overwrite")
-        shutil.rmtree(dst)
+    partial = dst.with_name(dst.name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
     known = set(typestore().types)
-    with open_bag(src) as reader, BagWriter(dst, storage=storage) as writer:
+    with open_bag(src) as reader:
+        if not topics_of_type(reader, (POINTCLOUD2,)):
+            raise DatasetError(
+                f"{src} has no {POINTCLOUD2} topic, nothing to convert; the bag has: {describe_topics(reader)}"
+            )
+        try:
+            _copy_bag(reader, src, partial, storage, known, laser_ids, summary, progress)
+        except BaseException:  # Ctrl-C included: no half bag is left behind
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+    if dst.exists():
+        shutil.rmtree(dst)
+    partial.rename(dst)
+    return summary
+
+
+def _copy_bag(
+    reader: Any,
+    src: str | Path,
+    dst: Path,
+    storage: str,
+    known: set[str],
+    laser_ids: bool,
+    summary: ConversionSummary,
+    progress: Callable[[int], None] | None,
+) -> None:
+    """Every message of ``reader`` (the bag ``src``) into a new ROS 2 bag ``dst``: clouds rewritten as XYZIRT, the
+    other messages of ROS 2 Jazzy types copied; counts go to ``summary``."""
+    from biloc_core.bags.messages import POINTCLOUD2, stamp_to_ns
+    from biloc_core.bags.writer import BagWriter
+    from biloc_core.datasets.common import Scan, write_scan
+    from biloc_core.pointcloud import decode_pointcloud2
+
+    with BagWriter(dst, storage=storage) as writer:
         skipped_types: dict[str, int] = {}
         for conn, t_ns, raw in reader.messages():
             if progress is not None:
@@ -115,6 +151,5 @@ def normalise_bag(
             summary.last_stamp_ns = stamp if summary.last_stamp_ns is None else max(summary.last_stamp_ns, stamp)
             if used_laser:
                 summary.count_read("clouds with laser ids mapped to rings")
-    for msgtype, n in sorted(skipped_types.items()):
-        summary.drop(f"messages of type {msgtype} (not in ROS 2 Jazzy) left out", n)
-    return summary
+        for msgtype, n in sorted(skipped_types.items()):
+            summary.drop(f"messages of type {msgtype} (not in ROS 2 Jazzy) left out", n)

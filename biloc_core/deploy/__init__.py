@@ -25,6 +25,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from biloc_core.checkpoint import publish_mode
 from biloc_core.deploy.fused import fuse_runtime
 from biloc_core.deploy.layers import (
     FoldedBatchNorm,
@@ -87,6 +88,7 @@ def export_deploy(model: Localizer, info: ModelInfo, path: str | os.PathLike, th
     tmp = f"{p}.tmp-{os.getpid()}"
     try:
         save_file(tensors, tmp, metadata=metadata)
+        publish_mode(tmp)
         os.replace(tmp, p)
     finally:
         if os.path.exists(tmp):

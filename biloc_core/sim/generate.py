@@ -13,6 +13,8 @@ later drives; each drive starts on its own day (stamps 2023-11-14 + chrono days,
 
 from __future__ import annotations
 
+import dataclasses
+import shutil
 import time as _time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -33,6 +35,7 @@ from biloc_core.sim.writer import DriveBagWriter
 EPOCH_NS = 1_700_000_000 * 10**9  # 2023-11-14T22:13:20Z: stamps are synthetic and deterministic
 DAY_NS = 86_400 * 10**9
 SPLITS_FILE = "splits.yaml"
+PARTIAL_SUFFIX = ".partial"  # a bag being written; renamed to the drive name when complete
 # base_link (rear axle, on the ground) -> velodyne: roof mount 1.85 m above the ground over the cabin, small known
 # misalignment
 EXTRINSIC_T = (1.10, 0.0, 1.85)
@@ -225,16 +228,27 @@ def generate(
     max_scans: int | None = None,
     on_scan: Callable[[str, int, int], None] | None = None,
     on_plans: Callable[[list[DrivePlan]], None] | None = None,
+    overwrite: bool = False,
 ) -> GenerationSummary:
     """Generate a preset into ``out_dir`` (bags ``out_dir/<drive>/`` and ``out_dir/splits.yaml``).
 
+    Each bag is written as ``<drive>.partial`` and renamed when complete, and ``splits.yaml`` comes last: an
+    interrupted run leaves only complete bags under their names (and a ``.partial`` folder that the next run
+    removes), never a half bag that looks valid.
+
     Args:
         drives: only these drive names (default all); max_scans: at most this many sweeps per drive (measurements);
-        on_scan(drive, i, n): progress; on_plans(plans): called once the plans exist (e.g. to size a progress bar).
+        on_scan(drive, i, n): progress; on_plans(plans): called once the plans exist (e.g. to size a progress bar);
+        overwrite: replace a dataset (``splits.yaml``) or drive bags already in ``out_dir`` (else ConfigError).
     """
     out = Path(out_dir)
-    if (out / SPLITS_FILE).exists():
-        raise ConfigError(f"{out} already holds a sim-town dataset ({SPLITS_FILE}); choose a new --out directory")
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; give a folder for the bags")
+    if (out / SPLITS_FILE).exists() and not overwrite:
+        raise ConfigError(
+            f"{out} already holds a sim-town dataset ({SPLITS_FILE}); choose a new --out directory or pass "
+            "--overwrite to write it again"
+        )
     out.mkdir(parents=True, exist_ok=True)
     t0 = _time.perf_counter()
     world = build_world(world_seed)
@@ -248,13 +262,30 @@ def generate(
     summary = GenerationSummary(
         preset.name, int(world_seed), int(drive_seed), vseed, world_seconds=_time.perf_counter() - t0
     )
+    existing = [p.name for p in plans if (out / p.name).exists()]
+    if existing and not overwrite:
+        raise ConfigError(
+            f"{out} already holds the drive bags {existing} (an interrupted run leaves its finished bags); pass "
+            "--overwrite to write them again, or choose a new --out directory"
+        )
+    if overwrite:
+        (out / SPLITS_FILE).unlink(missing_ok=True)  # an interrupted overwrite must not leave the old index
     if on_plans is not None:
         on_plans(plans)
     model = LidarModel(firings_per_sweep=preset.firings_per_sweep)
     for plan in plans:
-        summary.drives.append(
-            simulate_drive(world, plan, model, out / plan.name, storage, preset.gt_rate_hz, max_scans, on_scan)
-        )
+        final, partial = out / plan.name, out / f"{plan.name}{PARTIAL_SUFFIX}"
+        if partial.exists():
+            shutil.rmtree(partial)  # a bag an interrupted run was writing
+        try:
+            drive = simulate_drive(world, plan, model, partial, storage, preset.gt_rate_hz, max_scans, on_scan)
+        except BaseException:  # Ctrl-C included: no half bag is left behind
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+        if final.exists():
+            shutil.rmtree(final)
+        partial.rename(final)
+        summary.drives.append(dataclasses.replace(drive, path=str(final)))
     write_splits(out / SPLITS_FILE, world, preset, summary, plans, model)
     return summary
 
