@@ -366,7 +366,7 @@ def test_missing_layout_lists_what_was_looked_for(tmp_path: Path) -> None:
         nclt.locate(tmp_path, "2012-01-22")
     assert str(tmp_path / "velodyne_data" / "2012-01-22" / "velodyne_sync") in str(err.value)
     rc = main(["convert", "nclt", "--root", str(tmp_path), "--date", "2012-01-22", "--out", str(tmp_path / "o")])
-    assert rc == 1
+    assert rc == 2  # nothing converted: refused (1 is for some sequences failing beside converted ones)
 
 
 def test_split_presets() -> None:

@@ -83,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
 #: reverse, no permission): reported as one line, not a traceback. Other exceptions are bugs and keep theirs.
 PATH_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
 
-DEFAULT_INTERRUPTED = "nothing half-written was kept; run the same command again"
+#: The interrupted line of a subcommand without its own ``INTERRUPTED``: they write nothing, or only atomically.
+DEFAULT_INTERRUPTED = "nothing half-written was left; run the same command again"
 
 
 def _command_name(args: argparse.Namespace) -> str:

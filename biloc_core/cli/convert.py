@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
 
     from biloc_core.cli.progress import progress_bar
     from biloc_core.datasets import common, splits
-    from biloc_core.errors import BilocError
+    from biloc_core.errors import BilocError, DatasetError
 
     if args.dataset == "bag":
         from biloc_core.datasets.community import normalise_bag
@@ -174,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     out = Path(args.out)
+    if not Path(args.root).is_dir():
+        raise DatasetError(f"--root {args.root!r} is not a folder; give the folder of the raw {args.dataset} download")
     names = splits.resolve_sequences(args.dataset, args.date if args.dataset == "nclt" else args.sequence, args.split)
     rows: list[dict[str, Any]] = []
     written: list[str] = []
@@ -207,4 +209,10 @@ def run(args: argparse.Namespace) -> int:
     if written:
         splits.write_splits_file(out, args.dataset, written)
     print(json.dumps(rows, indent=2) if args.json else _table(rows))
+    if not written:  # nothing converted: a refusal, not a partial result
+        first = rows[0]["error"].splitlines()[0]
+        raise DatasetError(
+            f"none of the {len(rows)} sequence(s) could be converted (the table above says why); {rows[0]['name']}: "
+            f"{first}"
+        )
     return 1 if any("error" in r for r in rows) else 0

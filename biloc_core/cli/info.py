@@ -25,6 +25,10 @@ examples:
   biloc info sim/train_0 --cloud-topic /velodyne_points --row-mode fov
 """
 
+NO_CLOUDS = (
+    "no sensor_msgs/msg/PointCloud2 topic: this bag cannot be trained on, evaluated or localized in (convert a "
+    "community bag with `biloc convert bag`; LaserScan and packet topics are not read)"
+)
 MEASURE_CLOUDS = 20  # clouds used to measure ring elevations when no preset is given
 
 
@@ -167,13 +171,15 @@ def _pose_summary(reader: Any, topic: str, msgtype: str) -> dict[str, Any]:
 
 def summarise(args: argparse.Namespace) -> dict[str, Any]:
     from biloc_core.bags.messages import POINTCLOUD2, POSE_TYPES
-    from biloc_core.bags.reader import open_bag, topics
+    from biloc_core.bags.reader import connections_for, open_bag, topics
 
     with open_bag(args.bag) as reader:
         tops = topics(reader)
         clouds = [
             t.name for t in tops if t.msgtype == POINTCLOUD2 and (not args.cloud_topic or t.name in args.cloud_topic)
         ]
+        for name in args.cloud_topic or []:
+            connections_for(reader, name, (POINTCLOUD2,))  # TopicError: missing, or not a PointCloud2
         result: dict[str, Any] = {
             "bag": str(args.bag),
             "duration_s": (reader.end_time - reader.start_time) * 1e-9 if tops else 0.0,
@@ -182,6 +188,8 @@ def summarise(args: argparse.Namespace) -> dict[str, Any]:
             "clouds": {name: _cloud_summary(reader, name, args) for name in clouds},
             "poses": {t.name: _pose_summary(reader, t.name, t.msgtype) for t in tops if t.msgtype in POSE_TYPES},
         }
+        if not clouds:
+            result["note"] = NO_CLOUDS
     return result
 
 
@@ -210,6 +218,8 @@ def _print_text(r: dict[str, Any]) -> None:
             f"  range image 32x512 ({pr['row_mode']} rows, fov {pr['fov_up_deg']:+.2f}/{pr['fov_down_deg']:+.2f}"
             f" deg): valid pixels median {c['valid_pixel_fraction']['median']:.3f}"
         )
+    if "note" in r:
+        print(f"note: {r['note']}")
     for name, p in r["poses"].items():
         if "transforms" in p:
             print(f"tf {name}: " + ", ".join(f"{k} x{v}" for k, v in p["transforms"].items()))
