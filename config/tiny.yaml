@@ -8,7 +8,7 @@
 #   biloc export --checkpoint runs/tiny_biloc --out models/tiny_biloc.deploy.safetensors
 #
 # It shows the pipeline working end to end, not accuracy: one ~100 m training drive (34 scans), range images of
-# 32 x 256 (half the paper's width), 6 epochs. The recipe of config/simtown.yaml with these changes; see
+# 32 x 256 (half the paper's width), 4 epochs. The recipe of config/simtown.yaml with these changes; see
 # there for the choices. `--data DIR` reads DIR/splits.yaml (train and validation bags) and replaces data.bags /
 # data.val_bags below; paths on the command line resolve from the working directory, paths in this file from its
 # folder.
@@ -34,7 +34,7 @@ model:
   prediction: x0
 train:
   stage: teacher
-  epochs: 6
+  epochs: 4
   warmup_epochs: 1
   batch_size: 8
   lr: 0.001

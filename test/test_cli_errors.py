@@ -141,6 +141,7 @@ def test_bad_input_gives_one_error_line_and_exit_2(ws: Path, argv, fragment, cap
     lines = [x for x in err.splitlines() if ": error: " in x]
     assert len(lines) == 1 and lines[0].startswith(f"biloc {argv[0]}"), err  # one error line, named for the command
     assert fragment.replace("{ws}", str(ws)) in err
+    assert not (ws / "t").exists()  # train refuses before it creates the run folder or builds a frame cache
 
 
 def test_info_says_when_a_bag_has_no_cloud_topic(ws: Path, capsys) -> None:

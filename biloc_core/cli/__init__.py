@@ -31,9 +31,9 @@ examples:
   biloc info ouster_bag --sensor os1_32_g --json
   biloc simulate --preset tiny --out data/tiny           # sim-town drives as ROS 2 bags + splits.yaml
   biloc convert nclt --root /data/nclt --split train --split test --out data/nclt-bags
-  biloc train --config config/simtown.yaml --out runs/teacher
-  biloc evaluate --model runs/teacher --bags data/tiny/test_00 --out eval/teacher
-  biloc export --checkpoint runs/biloc --out biloc.deploy.safetensors # packed deploy model
+  biloc train --config config/tiny.yaml --data data/tiny --out runs/tiny_teacher
+  biloc evaluate --model runs/tiny_teacher --bags data/tiny/test_00 --out eval/tiny_teacher
+  biloc export --checkpoint runs/tiny_teacher --out models/tiny_teacher.deploy.safetensors   # packed deploy model
   biloc complexity --json                                # Table 1: params, OPs, memory per preset
   biloc bench kernels                                    # packed 1-bit kernels vs torch on the biloc shapes
 

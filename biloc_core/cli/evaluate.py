@@ -18,9 +18,12 @@ from biloc_core.cli.argtypes import nonnegative_float, positive_float, positive_
 
 EPILOG = """\
 examples:
-  biloc evaluate --model runs/teacher/best.safetensors --bags sim/test_0 sim/test_1 --out eval/teacher
-  biloc evaluate --model runs/biloc --bags sim/test_0 --train-bags sim/train_0 sim/train_1 --out eval/biloc -k 8
-  biloc evaluate --model deploy/biloc.safetensors --bags nclt/2012-02-12 --frame sensor --out eval/nclt
+  biloc evaluate --model runs/tiny_teacher/best.safetensors --bags data/tiny/test_00 --out eval/tiny_teacher_best
+  biloc evaluate --model runs/tiny_biloc --bags data/tiny/test_00 --train-bags data/tiny/train_00 \
+      --out eval/tiny_biloc_k8 -k 8
+  biloc evaluate --model models/tiny_biloc.deploy.safetensors --bags data/tiny/test_00 --frame sensor \
+      --out eval/tiny_biloc_deploy
+  biloc evaluate --model runs/tiny_biloc --bags data/tiny/test_00 --out eval/tiny_biloc --overwrite   # again
 """
 
 #: What an evaluation writes into OUT (the frame cache, OUT/cache, is not among them: it is reused).
@@ -84,6 +87,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cloud-topic", default=None)
     p.add_argument("--pose-topic", default=None)
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines (one per stage and bag)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
     p.add_argument("--device", default="cpu", help="cpu, cuda or auto")
 
@@ -119,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         cloud_topic=args.cloud_topic,
         pose_topic=args.pose_topic,
-        progress=lambda msg: print(msg, flush=True),
+        progress=None if args.no_progress else lambda msg: print(msg, flush=True),
         device=args.device,
     )
     if not args.no_plots:

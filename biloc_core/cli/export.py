@@ -13,8 +13,8 @@ import json
 
 EPILOG = """\
 examples:
-  biloc export --checkpoint runs/biloc --out models/biloc.deploy.safetensors
-  biloc export --checkpoint runs/biloc/best.safetensors --out biloc.deploy.safetensors --json
+  biloc export --checkpoint runs/tiny_biloc --out models/tiny_biloc.deploy.safetensors
+  biloc export --checkpoint runs/tiny_biloc/best.safetensors --out tiny_biloc.deploy.safetensors --json
 """
 
 

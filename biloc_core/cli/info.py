@@ -19,10 +19,10 @@ from typing import Any
 
 EPILOG = """\
 examples:
-  biloc info shared/data/real/vlp32c_garage
+  biloc info ../shared/data/real/vlp32c_garage
   biloc info drive.bag --json                      # ROS 1 bag, machine-readable
   biloc info ouster_bag --sensor os1_32_g          # project with a sensor preset
-  biloc info sim/train_0 --cloud-topic /velodyne_points --row-mode fov
+  biloc info data/tiny/train_00 --cloud-topic /velodyne_points --row-mode fov
 """
 
 NO_CLOUDS = (

@@ -17,8 +17,8 @@ from biloc_core.cli.argtypes import positive_int
 
 EPILOG = """\
 examples:
-  biloc simulate --preset tiny --out /tmp/simtown_tiny
-  biloc simulate --preset tiny --out /tmp/simtown_tiny --overwrite          # write it again (after a Ctrl-C)
+  biloc simulate --preset tiny --out data/tiny
+  biloc simulate --preset tiny --out data/tiny --overwrite          # write it again (after a Ctrl-C)
   biloc simulate --preset standard --out data/simtown --seed 3
   biloc simulate --preset standard --out data/simtown_new_drives --world-seed 3 --drive-seed 11
   biloc simulate --preset small --out /tmp/demo --storage mcap --preview
