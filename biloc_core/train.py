@@ -41,6 +41,7 @@ import torch.nn.functional as F
 import yaml
 from torch import nn
 
+from biloc_core.bags.reader import require_clouds
 from biloc_core.checkpoint import (
     BEST,
     CHECKPOINT,
@@ -61,7 +62,7 @@ from biloc_core.modelfile import ModelInfo
 from biloc_core.models.denoiser import POSE_DIM
 from biloc_core.models.localizer import WINDOW, Localizer
 from biloc_core.models.poses import PoseStats
-from biloc_core.models.registry import ModelConfig, build_model, get_config
+from biloc_core.models.registry import ModelConfig, backbone_class, build_model, get_config
 from biloc_core.objectives import AuxiliaryObjective, aux_active, stop_epoch_for
 from biloc_core.optim import WarmupCosine, build_adamw
 from biloc_core.projection import ProjectionConfig
@@ -92,7 +93,8 @@ _deep_merge = deep_merge
 def check_recipe(cfg: RunConfig) -> None:
     """Everything about a recipe that can be refused before any cache is built: the stage / teacher combination,
     the model preset and overrides (the model config is built), the sensor preset and projection, and that every
-    training and validation bag and the teacher exist. Raises ConfigError, CacheError or ModelFileError."""
+    training and validation bag and the teacher exist, and that every bag has the cloud topic with scans on it.
+    Raises ConfigError, CacheError, TopicError or ModelFileError."""
     tc = cfg.train
     if not cfg.data.bags:
         raise ConfigError("no training bags: set data.bags in the recipe, or pass --bags or --data")
@@ -103,7 +105,7 @@ def check_recipe(cfg: RunConfig) -> None:
             "the auxiliary objective needs train.teacher (a teacher run directory or checkpoint): "
             "--set train.teacher=RUN_DIR"
         )
-    model_config_from(cfg)
+    backbone_class(model_config_from(cfg).backbone)  # ConfigError: an argument the backbone does not take
     cache_settings_from(cfg)
     stop_epoch_for(tc.epochs, cfg.aux.stop_fraction)
     for what, bags in (("training", cfg.data.bags), ("validation", cfg.data.val_bags)):
@@ -113,6 +115,8 @@ def check_recipe(cfg: RunConfig) -> None:
                 f"{what} bags not found: {missing} (recipe paths resolve from {cfg.root}, command-line paths from "
                 "the working directory)"
             )
+        for b in bags:
+            require_clouds(resolve_path(cfg, b), cfg.data.cloud_topic)  # TopicError: no clouds to train on
     if tc.teacher:
         teacher = resolve_path(cfg, tc.teacher)
         if not os.path.exists(teacher):

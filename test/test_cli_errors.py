@@ -29,6 +29,15 @@ def write_bag_without_clouds(path: Path) -> None:
             w.write_odometry("/ground_truth", T0 + k * S // 10, "map", "base_link", np.array([k * 0.1, 0, 0]), q)
 
 
+def write_bag_with_zero_scans(path: Path) -> None:
+    """A bag whose cloud topic is declared (a recorder that subscribed) but never received a message."""
+    from biloc_core.bags.messages import POINTCLOUD2
+
+    with BagWriter(path) as w:
+        w._connection("/velodyne_points", POINTCLOUD2)
+        w.write_odometry("/ground_truth", T0, "map", "base_link", np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+
+
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A workspace: a drive, a bag without clouds, a tiny trained teacher run, its deploy file, an evaluation,
@@ -40,6 +49,7 @@ def ws(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("ws")
     write_drive(root / "drive", 24)
     write_bag_without_clouds(root / "no_clouds")
+    write_bag_with_zero_scans(root / "zero_scans")
     (root / "recipe.yaml").write_text(yaml.safe_dump(tiny_recipe(["drive"], epochs=1, max_steps_per_epoch=2)))
     base = ["--config", str(root / "recipe.yaml"), "--no-progress"]
     assert main(["train", *base, "--out", str(root / "teacher")]) == 0
@@ -84,6 +94,7 @@ BAD_INPUTS: list[tuple[list[str], str]] = [
     (["train", "--config", "{ws}/recipe.yaml", "--out", "{ws}/t", "--data", "{ws}/empty"], "holds no splits.yaml"),
     (["train", "--config", "{ws}/recipe.yaml", "--out", "{ws}/t", "--bags", "{ws}/missing"], "bags not found"),
     (["train", "--config", "{ws}/recipe.yaml", "--out", "{ws}/t", "--bags", "{ws}/no_clouds"], "PointCloud2"),
+    (["train", "--config", "{ws}/recipe.yaml", "--out", "{ws}/t", "--bags", "{ws}/zero_scans"], "zero scans"),
     (["train", "--config", "{ws}/recipe.yaml", "--out", "{ws}/t", "--epochs-now", "0"], "must be >= 1"),
     (["train", "--config", "{ws}/recipe.yaml", "--out", "{ws}/t", "--set", "model.preset=bilok"], "unknown model"),
     (["train", "--config", "{ws}/recipe.yaml", "--out", "{ws}/t", "--set", "model.hypotheses=0"], ">= 1"),
@@ -103,6 +114,7 @@ BAD_INPUTS: list[tuple[list[str], str]] = [
     (["evaluate", "--model", "{ws}/empty", "--bags", "{ws}/drive", "--out", "{ws}/e"], "holds no best"),
     (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/missing", "--out", "{ws}/e"], "bag not found"),
     (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/no_clouds", "--out", "{ws}/e"], "PointCloud2"),
+    (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/zero_scans", "--out", "{ws}/e"], "zero scans"),
     (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/drive", "--out", "{ws}/e", "-k", "0"], ">= 1"),
     (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/drive", "--out", "{ws}/e", "--x0-clip", "-1"], ">= 0"),
     (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/drive", "--out", "{ws}/notes.txt"], "is a file"),
@@ -142,6 +154,7 @@ def test_bad_input_gives_one_error_line_and_exit_2(ws: Path, argv, fragment, cap
     assert len(lines) == 1 and lines[0].startswith(f"biloc {argv[0]}"), err  # one error line, named for the command
     assert fragment.replace("{ws}", str(ws)) in err
     assert not (ws / "t").exists()  # train refuses before it creates the run folder or builds a frame cache
+    assert not (ws / "e").exists()  # evaluate refuses before it writes anything
 
 
 def test_info_says_when_a_bag_has_no_cloud_topic(ws: Path, capsys) -> None:

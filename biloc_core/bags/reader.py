@@ -111,3 +111,32 @@ def default_cloud_topic(reader: Any) -> str:
         f"cannot choose a cloud topic: expected exactly one PointCloud2 topic, found {clouds or 'none'}; "
         f"the bag has: {describe_topics(reader)}"
     )
+
+
+def require_clouds(path: str | Path, topic: str | None = None, choose: bool = True) -> str | None:
+    """The PointCloud2 topic that training and evaluation read from the bag at ``path``: ``topic``, or (when None)
+    :func:`default_cloud_topic` with ``choose``, or without it just a check that the bag has some PointCloud2 topic
+    (the caller picks one later; None is returned). Reads only the bag's index, so a bag without clouds is refused
+    before any frame cache is built.
+
+    Raises:
+        BagError: the bag is missing or unreadable. TopicError (naming the bag): no (such) PointCloud2 topic, or it
+            holds no message (zero scans).
+    """
+    with open_bag(path) as reader:
+        try:
+            if topic is None and not choose:
+                clouds = [t for t in topics(reader) if t.msgtype == POINTCLOUD2]
+                if not clouds:
+                    raise TopicError(f"no {POINTCLOUD2} topic; the bag has: {describe_topics(reader)}")
+                if not any(t.count for t in clouds):
+                    raise TopicError(f"its cloud topics {[t.name for t in clouds]} hold no message (zero scans)")
+                return None
+            name = default_cloud_topic(reader) if topic is None else topic
+            connections_for(reader, name, (POINTCLOUD2,))
+        except TopicError as err:
+            raise TopicError(f"{path}: {err}") from err
+        count = sum(t.count for t in topics(reader) if t.name == name)
+        if count == 0:
+            raise TopicError(f"{path}: cloud topic {name!r} holds no message (zero scans)")
+        return name

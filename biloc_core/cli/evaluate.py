@@ -97,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from biloc_core.bags.reader import require_clouds
     from biloc_core.cli.outputs import output_folder
     from biloc_core.evaluate import evaluate_model, markdown_table
     from biloc_core.inference.loader import file_format, resolve_checkpoint
@@ -105,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     output_folder(args.out)
     file_format(resolve_checkpoint(args.model))  # a missing or unreadable model is refused before OUT is touched
+    for bag in (args.bags or []) + (args.train_bags or []):
+        require_clouds(bag, args.cloud_topic, choose=False)  # so is a bag without clouds (the model names its topic)
     if clear_evaluation(args.out, args.overwrite):
         print(f"biloc evaluate: replaced the evaluation in {args.out} (--overwrite)", file=sys.stderr)
     ev = evaluate_model(

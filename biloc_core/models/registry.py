@@ -242,12 +242,9 @@ def get_config(name: str) -> ModelConfig:
 # building
 
 
-def build_backbone(cfg: BackboneConfig, in_channels: int = 5, image_hw: tuple[int, int] = (32, 512)) -> nn.Module:
-    """The frame encoder of ``cfg``: (N, in_channels, H, W) -> (N, feature_dim)."""
-    kwargs = {k: _tupled(v) for k, v in cfg.kwargs.items()}
-    if "windows" in kwargs:
-        kwargs["windows"] = tuple(tuple(w) for w in kwargs["windows"])
-    kwargs.update(in_channels=in_channels, image_hw=tuple(image_hw))
+def backbone_class(cfg: BackboneConfig) -> type[nn.Module]:
+    """The encoder class of ``cfg.kind``. ConfigError (one line: the unknown names and the accepted ones) when
+    ``cfg.kwargs`` names an argument the class does not take; checked without building anything."""
     if cfg.kind == "teacher":
         from biloc_core.models.teacher import TeacherEncoder as cls
     elif cfg.kind == "reactnet_vit":
@@ -259,12 +256,22 @@ def build_backbone(cfg: BackboneConfig, in_channels: int = 5, image_hw: tuple[in
     params = inspect.signature(cls.__init__).parameters
     if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
         accepted = sorted(n for n in params if n not in ("self", "in_channels", "image_hw"))
-        unknown = sorted(set(kwargs) - set(params))
+        unknown = sorted(set(cfg.kwargs) - set(params))
         if unknown:
             raise ConfigError(
                 f"backbone {cfg.kind!r} ({cls.__name__}) takes no argument {', '.join(map(repr, unknown))} (set in "
                 f"backbone.kwargs, e.g. by model.overrides); it takes {accepted}"
             )
+    return cls
+
+
+def build_backbone(cfg: BackboneConfig, in_channels: int = 5, image_hw: tuple[int, int] = (32, 512)) -> nn.Module:
+    """The frame encoder of ``cfg``: (N, in_channels, H, W) -> (N, feature_dim)."""
+    kwargs = {k: _tupled(v) for k, v in cfg.kwargs.items()}
+    if "windows" in kwargs:
+        kwargs["windows"] = tuple(tuple(w) for w in kwargs["windows"])
+    kwargs.update(in_channels=in_channels, image_hw=tuple(image_hw))
+    cls = backbone_class(cfg)
     try:
         return cls(**kwargs)
     except TypeError as err:
