@@ -180,3 +180,39 @@ def test_evaluate_overwrite_clears_the_old_evaluation_and_says_so(ws: Path, caps
     assert not stale.exists()  # nothing of the old evaluation stays beside the new one
     assert sorted(p.name for p in (ws / "eval" / "predictions").iterdir()) == ["drive.csv", "drive.npz"]
     assert json.loads((ws / "eval" / "results.json").read_text())["rows"]
+
+
+# (argv, what the interrupted line must say): every subcommand says how to continue after Ctrl-C
+INTERRUPTIONS = [
+    (["info", "bag"], "run the same command again"),
+    (["simulate", "--out", "o"], "--overwrite"),
+    (["convert", "nclt", "--root", "r", "--date", "2012-01-22", "--out", "o"], "complete bags are skipped"),
+    (["convert", "bag", "--src", "s", "--out", "o"], "run the same command again"),
+    (["train", "--config", "c.yaml", "--out", "o"], "plus --resume"),
+    (["train", "--config", "c.yaml", "--out", "o", "--resume"], "continue with the same command (the"),
+    (["evaluate", "--model", "m", "--bags", "b", "--out", "o"], "reuses the cache"),
+    (["export", "--checkpoint", "c", "--out", "o"], "run the same command again"),
+    (["complexity"], "run the same command again"),
+    (["bench", "kernels"], "run the same command again"),
+    (["experiment", "paper", "--out", "o"], "resumes from its last checkpoint"),
+    (["experiment", "results", "--out", "o"], "run the same command again"),
+]
+
+
+@pytest.mark.parametrize("argv, hint", INTERRUPTIONS, ids=[" ".join(a[:2]) for a, _ in INTERRUPTIONS])
+def test_every_interrupted_line_says_how_to_continue(argv, hint, capsys, monkeypatch) -> None:
+    import importlib
+
+    from biloc_core.cli import SUBCOMMANDS
+
+    module = importlib.import_module(f"biloc_core.cli.{dict((n, m) for n, m, _ in SUBCOMMANDS)[argv[0]]}")
+
+    def ctrl_c(_args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(module, "run", ctrl_c)
+    rc, err = run_cli(argv, capsys)
+    assert rc == 130
+    name = " ".join(argv[:2]) if argv[0] in ("convert", "experiment") else argv[0]
+    line = err.strip().splitlines()[-1]
+    assert line.startswith(f"biloc {name}: interrupted; ") and hint in line, line

@@ -16,6 +16,7 @@ import yaml
 
 from biloc_core.cli import build_parser, main
 from biloc_core.inference import load_localizer
+from biloc_core.modelfile import save_model
 
 from conftest import REPO, SHARED
 
@@ -101,7 +102,7 @@ def quick_start(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return work
 
 
-def test_readme_quick_start_runs_as_written(quick_start: Path) -> None:
+def test_readme_quick_start_runs_as_written(quick_start: Path, tmp_path: Path) -> None:
     work = quick_start
     splits = yaml.safe_load((work / "data/tiny/splits.yaml").read_text())
     student = yaml.safe_load((work / "runs/tiny_biloc/config.yaml").read_text())
@@ -118,12 +119,19 @@ def test_readme_quick_start_runs_as_written(quick_start: Path) -> None:
     assert any(s.get("aux_grad_ratio", 0) > 0 for s in steps if s["kind"] == "step")  # distilled from the teacher
     rows = json.loads((work / "eval/tiny_biloc/results.json").read_text())["rows"]
     assert rows and (work / "eval/tiny_biloc/predictions/test_00.npz").is_file()
-    deploy, dinfo = load_localizer(work / "models/tiny_biloc.deploy.safetensors")
+    _, dinfo = load_localizer(work / "models/tiny_biloc.deploy.safetensors")
     assert dinfo.model.name == "biloc-t"
     # checkpoints and model files are readable by others (0644 under umask 022), not safetensors' 0600
     for f in ("runs/tiny_biloc/checkpoint.safetensors", "runs/tiny_biloc/best.safetensors"):
         assert stat.S_IMODE((work / f).stat().st_mode) == 0o644, f
     assert stat.S_IMODE((work / "models/tiny_biloc.deploy.safetensors").stat().st_mode) == 0o644
+    model, minfo = load_localizer(work / "runs/tiny_biloc")
+    mask = os.umask(0o022)
+    try:
+        save_model(tmp_path / "tiny_biloc.safetensors", model, minfo)  # a model file
+    finally:
+        os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "tiny_biloc.safetensors").stat().st_mode) == 0o644
 
 
 def test_every_help_example_parses_and_the_cheap_ones_run(quick_start: Path, capsys) -> None:

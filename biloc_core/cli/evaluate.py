@@ -29,7 +29,10 @@ examples:
 #: What an evaluation writes into OUT (the frame cache, OUT/cache, is not among them: it is reused).
 RESULT_ENTRIES = ("results.json", "results.md", "table.json", "calibration.json", "predictions", "plots")
 
-INTERRUPTED = "the frame cache built so far is kept; run the same command again (it reuses the cache)"
+INTERRUPTED = (
+    "the frame cache built so far is kept; run the same command again (it reuses the cache; add --overwrite if "
+    "OUT already got its results.json)"
+)
 
 
 def clear_evaluation(out: str, overwrite: bool) -> bool:
