@@ -160,5 +160,5 @@ def test_every_help_example_parses_and_the_cheap_ones_run(quick_start: Path, cap
         os.chdir(cwd)
         torch.set_num_threads(threads)
     commands = sorted({a[0] for a in to_run})
-    assert commands == ["evaluate", "experiment", "export", "info", "simulate", "train"], commands
+    assert commands == ["evaluate", "experiment", "export", "info", "localize", "score", "simulate", "train"], commands
     assert len(to_run) >= 10
