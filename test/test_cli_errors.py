@@ -119,6 +119,12 @@ BAD_INPUTS: list[tuple[list[str], str]] = [
     (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/drive", "--out", "{ws}/e", "--x0-clip", "-1"], ">= 0"),
     (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/drive", "--out", "{ws}/notes.txt"], "is a file"),
     (["evaluate", "--model", "{ws}/teacher", "--bags", "{ws}/drive", "--out", "{ws}/eval"], "already holds"),
+    # localize, score
+    (["localize", "--model", "{ws}/missing", "--bags", "{ws}/drive", "--out", "{ws}/l"], "does not exist"),
+    (["localize", "--model", "{ws}/teacher", "--bags", "{ws}/no_clouds", "--out", "{ws}/l"], "PointCloud2"),
+    (["localize", "--model", "{ws}/teacher", "--bags", "{ws}/drive", "--out", "{ws}/l", "--hypotheses", "0"], ">= 1"),
+    (["score", "--estimates", "{ws}/missing", "--truth", "{ws}/drive", "--out", "{ws}/s"], "estimates not found"),
+    (["score", "--estimates", "{ws}/drive", "--truth", "{ws}/drive", "--out", "{ws}/s"], "topic '/pose' not in bag"),
     # export
     (["export", "--checkpoint", "{ws}/teacher.deploy", "--out", "{ws}/x.deploy"], "already a deploy file"),
     (["export", "--checkpoint", "{ws}/missing", "--out", "{ws}/x.deploy"], "does not exist"),
@@ -192,6 +198,8 @@ INTERRUPTIONS = [
     (["train", "--config", "c.yaml", "--out", "o", "--resume"], "continue with the same command (the"),
     (["evaluate", "--model", "m", "--bags", "b", "--out", "o"], "reuses the cache"),
     (["export", "--checkpoint", "c", "--out", "o"], "run the same command again"),
+    (["localize", "--model", "m", "--bags", "b", "--out", "o"], "remove OUT"),
+    (["score", "--estimates", "e", "--truth", "t", "--out", "o"], "run the same command again"),
     (["complexity"], "run the same command again"),
     (["bench", "kernels"], "run the same command again"),
     (["experiment", "paper", "--out", "o"], "resumes from its last checkpoint"),

@@ -22,8 +22,20 @@ from conftest import REPO, SHARED
 
 QUICK_START_MARKER = "<!-- quick-start:"
 #: Examples that are not run: they need downloads (NCLT, Oxford, community bags), bigger sim-town presets, several
-#: processes or minutes of compute (all presets' complexity, the benchmarks). They are still parsed.
-NOT_RUN_TOKENS = ("~", "nclt", "oxford", "simtown", "standard", "small", "drive.bag", "ouster_bag", "/tmp/")
+#: processes or minutes of compute (all presets' complexity, the benchmarks, localize with K = 16 over two bags in
+#: the training model). They are still parsed.
+NOT_RUN_TOKENS = (
+    "~",
+    "nclt",
+    "oxford",
+    "simtown",
+    "standard",
+    "small",
+    "drive.bag",
+    "ouster_bag",
+    "/tmp/",
+    "loc/two_bags",
+)
 NOT_RUN_COMMANDS = ("complexity", "bench", "convert", "experiment")
 
 

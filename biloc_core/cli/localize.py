@@ -24,6 +24,11 @@ examples:
   biloc score --estimates loc/test_00/estimates --truth data/tiny/test_00 --out score/test_00
 """
 
+INTERRUPTED = (
+    "OUT/estimates is left incomplete (the bag being written was not closed); remove OUT, or choose a new --out, "
+    "and run the same command again"
+)
+
 _TYPES = {"int": int, "float": float, "str": str, "float_list": float}
 
 
