@@ -125,19 +125,26 @@ def build_package(work: Path) -> RosPrefix:
 
 SHIPPED_SHM_PROFILE = REPO / "config" / "fastdds_shm.xml"
 _LOOPBACK_ONLY = "<interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>"
+# Reliable writers announce their state every 50 ms instead of Fast DDS's 3 s, so that Publisher.wait_for_all_acked
+# returns as soon as the readers have the data (measured: 3.0 s per call with the default, 0.05 s with this)
+_FAST_HEARTBEAT = (
+    '  <data_writer profile_name="biloc_test_writer" is_default_profile="true"><times><heartbeatPeriod>'
+    "<sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod></times></data_writer>\n"
+)
 
 
 def loopback_shm_profile(work: Path, shipped: Path = SHIPPED_SHM_PROFILE) -> Path:
-    """The shipped large-SHM Fast DDS profile with its UDPv4 transport limited to 127.0.0.1, written to
-    ``work/fastdds_shm_loopback.xml``: the tests' processes use the shipped segment size and never send a packet
-    beyond the loopback interface (the shipped profile keeps UDP on every interface for multi-machine use)."""
+    """The tests' Fast DDS profile, written to ``work/fastdds_shm_loopback.xml``: the shipped large-SHM profile (same
+    segment size) with its UDPv4 transport limited to 127.0.0.1, so the tests' processes never send a packet beyond
+    the loopback interface (the shipped profile keeps UDP on every interface for multi-machine use), and a 50 ms
+    heartbeat for reliable writers (``wait_for_all_acked`` then waits for delivery, not for the next 3 s beat)."""
     text = shipped.read_text()
-    marker = "<type>UDPv4</type>"
-    if text.count(marker) != 1:
-        raise RuntimeError(f"{shipped}: expected exactly one UDPv4 transport descriptor")
+    marker, end = "<type>UDPv4</type>", "</profiles>"
+    if text.count(marker) != 1 or text.count(end) != 1:
+        raise RuntimeError(f"{shipped}: expected exactly one UDPv4 transport descriptor and one </profiles>")
     work.mkdir(parents=True, exist_ok=True)
     out = work / "fastdds_shm_loopback.xml"
-    out.write_text(text.replace(marker, marker + _LOOPBACK_ONLY))
+    out.write_text(text.replace(marker, marker + _LOOPBACK_ONLY).replace(end, _FAST_HEARTBEAT + end))
     return out
 
 
