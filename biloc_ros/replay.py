@@ -99,7 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop", action="store_true", help="start over after the last bag until stopped")
     p.add_argument("--topics", nargs="+", metavar="T", help="play only these topics (default: all)")
     p.add_argument("--remap", action="append", type=_parse_remap, default=[], metavar="OLD:=NEW", help="rename a topic")
-    p.add_argument("--clock", action="store_true", help="publish /clock from the bag time (for use_sim_time)")
+    p.add_argument(
+        "--clock",
+        action="store_true",
+        help="publish /clock from the bag time (for use_sim_time nodes); the recorded times are kept, so /clock jumps "
+        "between bags (forward or back) and back to the first bag's start at a --loop",
+    )
     p.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds of each bag")
     p.add_argument("--duration", type=float, default=None, metavar="D", help="play at most D seconds of each bag")
     p.add_argument(
