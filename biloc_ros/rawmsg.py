@@ -1,5 +1,5 @@
-"""Raw (serialized CDR) messages between rosbags and rclpy: message classes by type name, bag QoS -> rclpy QoS, and
-the Fast DDS large shared-memory profile shipped with the package.
+"""Raw (serialized CDR) messages between rosbags and rclpy: message classes by type name, PointCloud2 CDR bytes,
+bag QoS -> rclpy QoS, and the Fast DDS large shared-memory profile shipped with the package.
 
 rclpy publishes ``bytes`` as they are (``Publisher.publish(raw)``) and a ``raw=True`` subscription hands the received
 CDR bytes unchanged, so a ROS 2 bag's payloads go on the wire untouched; ``create_publisher`` / ``create_subscription``
@@ -44,6 +44,25 @@ def import_message_type(typename: str) -> Any:
     if cls is None:
         raise MessageTypeError(f"message type {typename}: package {pkg!r} has no {kind} {name!r}")
     return cls
+
+
+def cloud_cdr(
+    stamp_ns: int,
+    frame_id: str,
+    xyz: Any,
+    intensity: Any = None,
+    ring: Any = None,
+    time_s: Any = None,
+) -> bytes:
+    """A sensor_msgs/PointCloud2 as ROS 2 CDR bytes (what ``Publisher.publish(bytes)`` sends), in the velodyne
+    driver's layout: xyz (N, 3) metres, intensity / ring / time_s (N,) (time in seconds after the stamp) or None
+    (a None field is left out of the cloud). Built with the core's encoder (biloc_core.pointcloud.encode_xyzirt)."""
+    from biloc_core.bags.messages import POINTCLOUD2, make_pointcloud2, typestore
+    from biloc_core.pointcloud import encode_xyzirt
+
+    fields, step, data = encode_xyzirt(xyz, intensity, ring, time_s)
+    msg = make_pointcloud2(stamp_ns, frame_id, fields, step, data)
+    return bytes(typestore().serialize_cdr(msg, POINTCLOUD2))
 
 
 def qos_from_bag(profiles: Sequence[Any], default_depth: int = 10) -> Any:

@@ -2,9 +2,9 @@
 <!--
   Fast DDS profile with 32 MiB shared-memory segments (the default is 512 KiB, smaller than one 1.5-2 MB cloud).
   With the default segment a large message is fragmented and a best-effort reader loses most of them (measured:
-  docs/BENCHMARKS.md, "Node: QoS delivery of large clouds"). The segment that matters is the PUBLISHER's: load this
-  profile in the process of a best-effort cloud driver (and of `replay`, which loads it by itself unless the variable
-  is set):
+  docs/BENCHMARKS.md, "ROS transport: QoS delivery of large clouds"). The segment that matters is the PUBLISHER's:
+  load this profile in the process of a best-effort cloud driver (and of `replay`, which loads it by itself unless
+  the variable is set):
       export FASTRTPS_DEFAULT_PROFILES_FILE=$(ros2 pkg prefix biloc_ros)/share/biloc_ros/config/fastdds_shm.xml
   UDPv4 stays available (all interfaces) so that processes on other machines, or ones without this profile, still
   match.

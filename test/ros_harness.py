@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from biloc_ros.rawmsg import cloud_cdr  # noqa: F401  (re-exported: the tests' cloud builder)
+
 REPO = Path(__file__).resolve().parents[1]
 PKG = "biloc_ros"
 MATCH_TIMEOUT_S = 20.0  # discovery takes 0.3-3.6 s here; the bound only ends a broken test
@@ -276,25 +278,6 @@ class Proc:
     def __exit__(self, *_exc: object) -> None:
         if self.popen.poll() is None:
             self.stop()
-
-
-def cloud_cdr(
-    stamp_ns: int,
-    frame_id: str,
-    xyz: Any,
-    intensity: Any = None,
-    ring: Any = None,
-    time_s: Any = None,
-) -> bytes:
-    """A sensor_msgs/PointCloud2 as ROS 2 CDR bytes (what ``publish(bytes)`` sends), in the velodyne driver's
-    layout: xyz (N, 3) metres, intensity / ring / time_s (N,) or None (a None field is left out of the cloud).
-    Built with the core's own encoder (biloc_core.pointcloud.encode_xyzirt, biloc_core.bags.messages)."""
-    from biloc_core.bags.messages import POINTCLOUD2, make_pointcloud2, typestore
-    from biloc_core.pointcloud import encode_xyzirt
-
-    fields, step, data = encode_xyzirt(xyz, intensity, ring, time_s)
-    msg = make_pointcloud2(stamp_ns, frame_id, fields, step, data)
-    return bytes(typestore().serialize_cdr(msg, POINTCLOUD2))
 
 
 def same_payload(received: bytes, sent: bytes) -> bool:
