@@ -206,12 +206,24 @@ def test_replay_loop_starts_over(ros_prefix, ros_client, ros2_bag: Path) -> None
     ]
     with Proc(cmd, ros_prefix.env) as proc:
         ros_client.spin_until(lambda: len(odom) >= 100, what="two passes of /odom")
-        assert proc.stop(signal.SIGINT) == 0, proc.tail()
+        assert proc.stop(signal.SIGINT) == 0 and proc.signals_sent == [signal.SIGINT], proc.tail()
     first = [m for _t, m in odom[:50]]
     assert [m for _t, m in odom[50:100]] == first  # the second pass repeats the first
     ticks = [_stamp_ns(m) for _t, m in clock]
     jumps = [b - a for a, b in zip(ticks, ticks[1:], strict=False) if b < a]
     assert jumps and all(-j == pytest.approx(0.98 * S, abs=0.03 * S) for j in jumps)  # back to the start: a jump
+
+
+@pytest.mark.parametrize("run", range(3))
+def test_replay_sigterm_mid_playback_exits_0(ros_prefix, ros_client, ros2_bag: Path, run: int) -> None:
+    # one SIGTERM while the playback thread is between messages ends it: exit 0, no second signal, no traceback
+    _PointCloud2, Odometry, _Clock = _types()
+    odom = ros_client.collect("/odom", Odometry, raw=True)
+    cmd = [ros_prefix.executable("replay"), ros2_bag, "--loop", "--topics", "/odom", "--wait-for-subscribers", "20"]
+    with Proc(cmd, ros_prefix.env) as proc:
+        ros_client.spin_until(lambda: len(odom) >= 3 + run, what="the playback to be under way")
+        assert proc.stop(signal.SIGTERM) == 0, proc.tail()
+    assert proc.signals_sent == [signal.SIGTERM] and "Traceback" not in proc.output
 
 
 def test_replay_errors_exit_2(ros_prefix, ros2_bag: Path, tmp_path: Path) -> None:
@@ -348,3 +360,19 @@ def test_replay_progress_line_on_a_terminal(ros_prefix, real_bags: list[Path]) -
     with Proc(cmd, ros_prefix.env) as proc:
         assert proc.wait() == 0
     assert "\r" not in proc.output and "msgs published" not in proc.output
+
+
+def test_replay_loads_the_shm_profile_unless_one_is_chosen(monkeypatch: pytest.MonkeyPatch) -> None:
+    from biloc_ros import rawmsg
+
+    for var in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE", "RMW_IMPLEMENTATION"):
+        monkeypatch.delenv(var, raising=False)
+    path = rawmsg.use_shm_profile_by_default()
+    assert path is not None and path.name == "fastdds_shm.xml" and "<segment_size>33554432<" in path.read_text()
+    assert rawmsg.os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(path)
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", "/elsewhere/mine.xml")  # the user's choice stays
+    assert rawmsg.use_shm_profile_by_default() is None
+    assert rawmsg.os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/elsewhere/mine.xml"
+    monkeypatch.delenv("FASTRTPS_DEFAULT_PROFILES_FILE")
+    monkeypatch.setenv("RMW_IMPLEMENTATION", "rmw_cyclonedds_cpp")  # another middleware: not Fast DDS's file
+    assert rawmsg.use_shm_profile_by_default() is None and "FASTRTPS_DEFAULT_PROFILES_FILE" not in rawmsg.os.environ
