@@ -6,13 +6,17 @@ Fixtures built on it live in conftest.py (``ros_prefix``, ``ros_client``, ``tf2_
 - :func:`colcon_build` / :class:`RosPrefix`: ``python -m colcon build`` of the repository into a temporary prefix
   (nothing written to the repository), the environment children need (``RosPrefix.env``), and
   :meth:`RosPrefix.executable` (``ros2 run`` resolution: ``ament_index get_package_prefix(pkg)/lib/pkg/exe``).
-- :func:`configure_dds_env`: ROS_DOMAIN_ID unique per run, localhost-only discovery and the large-SHM Fast DDS profile
-  in ``os.environ``, before any ``rclpy.init``.
-- :class:`Proc`: a started executable whose output is collected line by line; ``wait_for(regex)``, ``stop()``
-  (SIGINT, then SIGTERM, then SIGKILL + ``fastdds shm clean``), ``tail()``.
-- :class:`RosClient`: a per-test rclpy Context, node and executor; ``spin_until(predicate)``, raw publishers and
-  collecting subscriptions, and waits on matches (never fixed sleeps).
-- :func:`build_tf2_msgs`: the tf2_msgs stand-in interface package (TFMessage only) built from the pip build wheels.
+- :func:`configure_dds_env` + :func:`loopback_shm_profile`: ROS_DOMAIN_ID unique per run (BILOC_TEST_DOMAIN_ID
+  overrides), localhost-only discovery and the shipped large-SHM Fast DDS profile limited to loopback, in
+  ``os.environ`` before any ``rclpy.init``.
+- :class:`Proc`: a started executable whose output is collected line by line; ``wait_for(regex)``, ``wait()``,
+  ``stop(sig)`` (then SIGTERM, then SIGKILL + ``fastdds shm clean``; ``signals_sent`` shows an escalation), ``tail()``.
+- :class:`RosClient`: a per-test rclpy Context, node and executor; ``spin_until(predicate)``, ``collect`` (messages
+  or raw bytes with their receive times), ``publisher`` / ``publish_when_matched``, ``call`` (services), and waits on
+  matches (never fixed sleeps). :func:`cloud_cdr` builds PointCloud2 CDR bytes; :func:`same_payload` /
+  :func:`assert_same_payloads` compare what arrived with what was sent.
+- :func:`build_tf2_msgs`: the tf2_msgs stand-in interface package (TFMessage only) built from the pip build wheels;
+  :meth:`Tf2Msgs.activate` (this process) and :meth:`Tf2Msgs.with_env` (children) make it importable.
 """
 
 from __future__ import annotations
