@@ -7,8 +7,9 @@ are also counted by defect (:data:`biloc_ros.cloud_input.DEFECTS`).
 
 Times: ``latency`` = receive (the subscription callback) -> the pose published, on the steady clock;
 ``input_delay`` = the node's clock at receive minus the header stamp (sim time under ``use_sim_time``);
-``start_age`` = the node's clock when processing starts minus the stamp, reported per diagnostics period so that a
-growing trend under overload shows.
+``queue wait`` = receive -> the worker starting on the scan (steady clock: the age the node adds before it works on a
+scan, independent of how the clouds are stamped), reported per diagnostics period so that a growing trend under
+overload shows.
 """
 
 from __future__ import annotations
@@ -71,9 +72,9 @@ class NodeStats:
                 self.in_flight -= 1
             self.last_outcome = key
 
-    def on_start(self, age_ms: float, input_delay_ms: float) -> None:
+    def on_start(self, queue_wait_ms: float, input_delay_ms: float) -> None:
         with self._lock:
-            self._start_age_ms.append(age_ms)
+            self._start_age_ms.append(queue_wait_ms)
             self.input_delay_ms.append(input_delay_ms)
 
     def on_localized(self, latency_ms: float, spread_m: float, ambiguous: bool) -> None:
@@ -87,7 +88,7 @@ class NodeStats:
 
     # --- the report --------------------------------------------------------------------------------------------
     def snapshot(self) -> dict[str, str]:
-        """Key -> value strings for the DiagnosticStatus (start ages: those since the previous snapshot)."""
+        """Key -> value strings for the DiagnosticStatus (queue waits: those since the previous snapshot)."""
         with self._lock:
             ages, self._start_age_ms = self._start_age_ms, []
             out = {
@@ -105,9 +106,9 @@ class NodeStats:
                 out[f"malformed {k}"] = str(v)
             out.update(_percentiles("latency", self.latency_ms))
             out.update(_percentiles("input delay", self.input_delay_ms))
-            out["start age p50 (ms)"] = _fmt(np.percentile(ages, 50)) if ages else "nan"
-            out["start age max (ms)"] = _fmt(max(ages)) if ages else "nan"
-            out["start age samples"] = str(len(ages))
+            out["queue wait p50 (ms)"] = _fmt(np.percentile(ages, 50)) if ages else "nan"
+            out["queue wait max (ms)"] = _fmt(max(ages)) if ages else "nan"
+            out["queue wait samples"] = str(len(ages))
             out["hypothesis spread (m)"] = _fmt(self.last_spread_m, 3)
             out["last outcome"] = self.last_outcome
         return out

@@ -366,7 +366,7 @@ class LocalizerNode(LifecycleNode):
             self._drop_malformed(err)
             return
         now_ns = self.get_clock().now().nanoseconds
-        self.stats.on_start((now_ns - header.stamp_ns) * 1e-6, (scan.recv_clock_ns - header.stamp_ns) * 1e-6)
+        self.stats.on_start((time.monotonic() - scan.recv_mono) * 1e3, (scan.recv_clock_ns - header.stamp_ns) * 1e-6)
         max_age = self.settings.max_scan_age_s
         if max_age > 0 and now_ns - header.stamp_ns > max_age * 1e9:
             self.stats.on_drop(DropReason.STALE)

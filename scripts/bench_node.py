@@ -1,0 +1,260 @@
+"""Node latency benchmark: the ``localizer`` node's receive -> publish latency beside the pipeline alone, and its
+behaviour at twice the rate it sustains. Prints a Markdown table and writes it (with the raw numbers) to
+``docs/results/node_latency.json`` and the "Node latency" section of docs/BENCHMARKS.md is copied from the printout.
+
+Run from the repository root (about 5 minutes on 2 cores):
+
+    .venv/bin/python scripts/bench_node.py [--scans 24] [--overload-scans 60] [--out docs/results/node_latency.json]
+
+What it does, on ONE core for the node (``taskset`` core 0, ``threads: 1``; the publishing client runs on core 1):
+
+- models: the shipped-scale BiLoc deploy model (``biloc-t``, docs/results/standard/models/biloc_s0.deploy.safetensors)
+  and a paper-scale one (preset ``biloc``, random weights: latency does not depend on the values; written as a deploy
+  file with the shipped model's metadata), each at K = 1 and K = 8;
+- clouds: sim-town tiny's test drive at the model's 0.4 s scan period (HDL-32E layout, decimated to 512 firings);
+- pipeline alone: ``OnlineLocalizer.push`` on the same clouds in this process, pinned to core 0, before the node runs;
+- node: the clouds published one at a time (the next after the previous pose arrived), so nothing queues: the node's
+  own receive -> publish latency (its /diagnostics, steady clock) and the client's publish -> pose received;
+- overload (paper scale, K = 8): the clouds published at twice the rate the paced run sustained; the counters
+  (received = localized + dropped by cause) and the queue wait (receive -> processing start) per diagnostics report,
+  whose trend (least-squares slope) shows whether latency grows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "test"))
+SHIPPED = REPO / "docs/results/standard/models/biloc_s0.deploy.safetensors"
+
+
+def cpu_name() -> str:
+    out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    for line in out.splitlines():
+        if line.startswith("Model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor()
+
+
+def paper_scale_model(path: Path) -> Path:
+    """A deploy file of the paper-scale ``biloc`` preset with random weights and the shipped model's metadata."""
+    import torch
+
+    from biloc_core.deploy import export_deploy
+    from biloc_core.inference import load_localizer
+    from biloc_core.models.registry import build_model, get_config
+
+    _, info = load_localizer(SHIPPED)
+    torch.manual_seed(0)
+    model = build_model(get_config("biloc")).eval()
+    model.pose_stats = info.pose_stats
+    export_deploy(model, dataclasses.replace(info, model=get_config("biloc")), path)
+    return path
+
+
+def pipeline_alone(model: Path, k: int, clouds: list[bytes]) -> dict[str, float]:
+    """p50 / p99 ms of ``OnlineLocalizer.push`` (projection + encode + decode) per scan, this process on core 0."""
+    from biloc_core.inference import Estimate, LocalizerSettings, OnlineLocalizer
+    from biloc_ros.cloud_input import decode_points, read_header
+
+    os.sched_setaffinity(0, {0})
+    loc = OnlineLocalizer.from_file(model, LocalizerSettings(hypotheses=k, threads=1))
+    times = []
+    for raw in clouds:
+        h = read_header(raw)
+        t0 = time.perf_counter()
+        out = loc.push(decode_points(h, 10**8), h.stamp_ns)
+        times.append((time.perf_counter() - t0) * 1e3)
+        assert isinstance(out, Estimate), out
+    os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+    a = np.asarray(times[1:])  # the first push pays one-off costs
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+class NodeRun:
+    """One node process on core 0 and this process's client (core 1)."""
+
+    def __init__(self, client, model: Path, k: int, ns: str) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from ros_harness import Proc
+        from sensor_msgs.msg import PointCloud2
+
+        self.client, self.ns = client, ns
+        self.poses = client.collect(f"{ns}/pose", PoseWithCovarianceStamped)
+        self.diag = client.collect("/diagnostics", DiagnosticArray)
+        self.pub = client.publisher(f"{ns}/velodyne_points", PointCloud2, client.qos(depth=100))
+        args = ["-p", f"model:={model}", "-p", f"hypotheses:={k}", "-p", "threads:=1", "-p", "max_scan_age_s:=0.0"]
+        args += ["-p", "diagnostics_period_s:=0.5", "-r", f"__ns:={ns}"]
+        env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        cmd = ["taskset", "-c", "0", sys.executable, "-m", "biloc_ros.localizer", "--ros-args", *args]
+        self.proc = Proc(cmd, env)
+        self.proc.wait_for("active: localizing", timeout=180)
+        client.wait_for_subscribers(self.pub)
+
+    def reports(self) -> list[dict[str, str]]:
+        name = f"{self.ns}/biloc_localizer: localization"
+        return [{kv.key: kv.value for kv in st.values} for _, a in self.diag for st in a.status if st.name == name]
+
+    def wait_counted(self, n: int) -> dict[str, str]:
+        def done():
+            r = self.reports()
+            return r[-1] if r and r[-1]["scans received"] == str(n) and r[-1]["scans in flight"] == "0" else None
+
+        return self.client.spin_until(done, 300, f"{n} scans counted")
+
+    def stop(self) -> int:
+        return self.proc.stop(signal.SIGINT)
+
+
+def paced(run: NodeRun, clouds: list[bytes]) -> dict[str, float]:
+    """Publish one cloud at a time; the node's latency percentiles and the client's publish -> pose."""
+    client_ms = []
+    for i, raw in enumerate(clouds):
+        t0 = time.monotonic()
+        run.pub.publish(raw)
+        run.client.spin_until(lambda i=i: len(run.poses) > i, 300, f"pose {i}")
+        client_ms.append((run.poses[i][0] - t0) * 1e3)
+        run.client.spin_until(lambda: False if time.monotonic() - t0 < 0.05 else True, 5)  # 50 ms apart at least
+    rep = run.wait_counted(len(clouds))
+    c = np.asarray(client_ms[1:])
+    return {
+        "node_p50_ms": float(rep["latency p50 (ms)"]),
+        "node_p99_ms": float(rep["latency p99 (ms)"]),
+        "client_p50_ms": float(np.percentile(c, 50)),
+        "client_p99_ms": float(np.percentile(c, 99)),
+        "localized": int(rep["scans localized"]),
+    }
+
+
+def overload(run: NodeRun, clouds: list[bytes], period_s: float) -> dict:
+    """Publish every ``period_s`` (half the sustained processing time); counters and the queue-wait trend."""
+    t_start = time.monotonic()
+    for i, raw in enumerate(clouds):
+        run.client.spin_until(lambda i=i: time.monotonic() >= t_start + i * period_s, 60)
+        run.pub.publish(raw)
+    rep = run.wait_counted(len(clouds))
+    series = [(float(r["queue wait max (ms)"]), float(r["queue wait p50 (ms)"])) for r in run.reports()]
+    series = [s for s in series if np.isfinite(s[0])]
+    mx = np.asarray([s[0] for s in series])
+    slope = float(np.polyfit(np.arange(mx.size) * 0.5, mx, 1)[0]) if mx.size >= 3 else float("nan")
+    dropped = {k[len("dropped ") :]: int(v) for k, v in rep.items() if k.startswith("dropped ") and int(v)}
+    half = mx.size // 2
+    return {
+        "publish_period_ms": period_s * 1e3,
+        "received": int(rep["scans received"]),
+        "localized": int(rep["scans localized"]),
+        "dropped": dropped,
+        "adds_up": int(rep["scans received"]) == int(rep["scans localized"]) + sum(dropped.values()),
+        "queue_wait_max_ms_first_half_median": float(np.median(mx[:half])) if half else float("nan"),
+        "queue_wait_max_ms_second_half_median": float(np.median(mx[half:])) if half else float("nan"),
+        "queue_wait_max_slope_ms_per_s": slope,
+        "latency_p50_ms": float(rep["latency p50 (ms)"]),
+        "latency_p99_ms": float(rep["latency p99 (ms)"]),
+    }
+
+
+def markdown(res: dict) -> str:
+    lines = [
+        f"CPU: {res['cpu']} (kernel path {res['kernel_path']}); node on one core (taskset core 0, threads 1), "
+        f"client on core 1; sim-town tiny clouds ({res['points_per_cloud']} points), {res['scans']} scans per row "
+        "(the first left out), published one at a time. Receive -> publish is the node's own /diagnostics figure "
+        "(steady clock); publish -> pose is the client's; the pipeline alone is OnlineLocalizer.push in the "
+        "benchmark process on the same core, same clouds, same run.",
+        "",
+        "| model | K | pipeline alone p50 / p99 (ms) | node receive -> publish p50 / p99 (ms) | client publish -> pose "
+        "p50 / p99 (ms) | node / pipeline (p50) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in res["rows"]:
+        p, n = row["pipeline"], row["node"]
+        lines.append(
+            f"| {row['model']} | {row['k']} | {p['p50_ms']:.1f} / {p['p99_ms']:.1f} | {n['node_p50_ms']:.1f} / "
+            f"{n['node_p99_ms']:.1f} | {n['client_p50_ms']:.1f} / {n['client_p99_ms']:.1f} | "
+            f"{n['node_p50_ms'] / p['p50_ms']:.2f}x |"
+        )
+    o = res["overload"]
+    lines += [
+        "",
+        f"Overload ({o['model']}, K = {o['k']}): {o['received']} clouds published every {o['publish_period_ms']:.0f} ms "
+        f"(half the paced receive -> publish p50): localized {o['localized']}, dropped {o['dropped']} "
+        f"(received = localized + dropped: {o['adds_up']}); queue wait (receive -> processing start) per 0.5 s report: "
+        f"median of the maxima {o['queue_wait_max_ms_first_half_median']:.0f} ms in the first half, "
+        f"{o['queue_wait_max_ms_second_half_median']:.0f} ms in the second, slope "
+        f"{o['queue_wait_max_slope_ms_per_s']:+.1f} ms/s; receive -> publish p50 / p99 "
+        f"{o['latency_p50_ms']:.0f} / {o['latency_p99_ms']:.0f} ms.",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scans", type=int, default=24, help="scans per latency row (default 24)")
+    ap.add_argument("--overload-scans", type=int, default=60, help="scans of the overload run (default 60)")
+    ap.add_argument("--out", type=Path, default=REPO / "docs/results/node_latency.json")
+    args = ap.parse_args()
+
+    import ros_harness
+    from localizer_harness import PERIOD_NS, make_drive, restamp
+
+    from biloc_core import kernels
+
+    ros_harness.configure_dds_env()
+    tmp = Path(tempfile.mkdtemp(prefix="bench-node-"))
+    n_drive = max(args.scans, 12)
+    drive = make_drive(tmp, n=n_drive)
+    paper = paper_scale_model(tmp / "biloc_paper_random.deploy.safetensors")
+    client = ros_harness.RosClient("bench_node_client")
+    os.sched_setaffinity(0, {1 % (os.cpu_count() or 1)})
+    from biloc_core.bags.messages import POINTCLOUD2, typestore
+
+    points = int(typestore().deserialize_cdr(drive.clouds[0], POINTCLOUD2).width)
+    res: dict = {
+        "cpu": cpu_name(),
+        "kernel_path": kernels.resolve_path(None),
+        "scans": args.scans,
+        "points_per_cloud": points,
+        "rows": [],
+    }
+    run_id = 0
+    for name, model in (("biloc-t (shipped)", SHIPPED), ("biloc (paper scale, random)", paper)):
+        for k in (1, 8):
+            t0 = time.time_ns()
+            clouds = [restamp(drive.clouds[i % n_drive], t0 + i * PERIOD_NS) for i in range(args.scans)]
+            pipe = pipeline_alone(model, k, clouds)
+            os.sched_setaffinity(0, {1 % (os.cpu_count() or 1)})
+            run = NodeRun(client, model, k, f"/bench{run_id}")
+            run_id += 1
+            node = paced(run, [restamp(c, t0 + 10**12 + i * PERIOD_NS) for i, c in enumerate(clouds)])
+            assert run.stop() == 0, run.proc.tail()
+            res["rows"].append({"model": name, "k": k, "pipeline": pipe, "node": node})
+            print(f"{name} K={k}: pipeline {pipe}, node {node}", flush=True)
+    sustained = res["rows"][-1]["node"]["node_p50_ms"] * 1e-3
+    run = NodeRun(client, paper, 8, f"/bench{run_id}")
+    t0 = time.time_ns()
+    clouds = [restamp(drive.clouds[i % n_drive], t0 + i * PERIOD_NS) for i in range(args.overload_scans)]
+    res["overload"] = {"model": "biloc (paper scale, random)", "k": 8, **overload(run, clouds, sustained / 2)}
+    assert run.stop() == 0, run.proc.tail()
+    client.close()
+    text = markdown(res)
+    print(text)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({**res, "markdown": text}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
