@@ -128,7 +128,7 @@ def paced(run: NodeRun, clouds: list[bytes]) -> dict[str, float]:
         run.pub.publish(raw)
         run.client.spin_until(lambda i=i: len(run.poses) > i, 300, f"pose {i}")
         client_ms.append((run.poses[i][0] - t0) * 1e3)
-        run.client.spin_until(lambda: False if time.monotonic() - t0 < 0.05 else True, 5)  # 50 ms apart at least
+        run.client.spin_until(lambda t0=t0: time.monotonic() - t0 >= 0.05, 5)  # 50 ms apart at least
     rep = run.wait_counted(len(clouds))
     c = np.asarray(client_ms[1:])
     return {
@@ -189,7 +189,8 @@ def markdown(res: dict) -> str:
     o = res["overload"]
     lines += [
         "",
-        f"Overload ({o['model']}, K = {o['k']}): {o['received']} clouds published every {o['publish_period_ms']:.0f} ms "
+        f"Overload ({o['model']}, K = {o['k']}): {o['received']} clouds published every "
+        f"{o['publish_period_ms']:.0f} ms "
         f"(half the paced receive -> publish p50): localized {o['localized']}, dropped {o['dropped']} "
         f"(received = localized + dropped: {o['adds_up']}); queue wait (receive -> processing start) per 0.5 s report: "
         f"median of the maxima {o['queue_wait_max_ms_first_half_median']:.0f} ms in the first half, "
