@@ -5,7 +5,9 @@ Counters add up at every instant: ``received = localized + sum(dropped) + in_fli
 stale, overload, inactive, superseded) and ``in_flight`` counts scans queued for or inside the worker. Malformed scans
 are also counted by defect (:data:`biloc_ros.cloud_input.DEFECTS`).
 
-Times: ``latency`` = receive (the subscription callback) -> the pose published, on the steady clock;
+Times: ``latency`` = receive (the subscription callback) -> the pose published, on the steady clock (the first
+localized scan after configure is reported on its own, ``first scan latency``: it pays one-off costs such as
+rosbags generating its deserializer and the kernels' first calls);
 ``input_delay`` = the node's clock at receive minus the header stamp (sim time under ``use_sim_time``);
 ``queue wait`` = receive -> the worker starting on the scan (steady clock: the age the node adds before it works on a
 scan, independent of how the clouds are stamped), reported per diagnostics period so that a growing trend under
@@ -54,6 +56,7 @@ class NodeStats:
             self._start_age_ms: list[float] = []
             self.last_spread_m = float("nan")
             self.last_outcome = ""
+            self.first_latency_ms = float("nan")
 
     # --- writers ---------------------------------------------------------------------------------------------
     def on_receive(self, queued: bool) -> None:
@@ -81,7 +84,10 @@ class NodeStats:
         with self._lock:
             self.localized += 1
             self.in_flight -= 1
-            self.latency_ms.append(latency_ms)
+            if self.localized == 1:
+                self.first_latency_ms = latency_ms
+            else:
+                self.latency_ms.append(latency_ms)
             self.last_spread_m = spread_m
             self.ambiguous += int(ambiguous)
             self.last_outcome = "ambiguous" if ambiguous else "localized"
@@ -105,6 +111,7 @@ class NodeStats:
             for k, v in sorted(self.malformed.items()):
                 out[f"malformed {k}"] = str(v)
             out.update(_percentiles("latency", self.latency_ms))
+            out["first scan latency (ms)"] = _fmt(self.first_latency_ms)
             out.update(_percentiles("input delay", self.input_delay_ms))
             out["queue wait p50 (ms)"] = _fmt(np.percentile(ages, 50)) if ages else "nan"
             out["queue wait max (ms)"] = _fmt(max(ages)) if ages else "nan"

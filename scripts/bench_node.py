@@ -12,7 +12,7 @@ What it does, on ONE core for the node (``taskset`` core 0, ``threads: 1``; the 
   and a paper-scale one (preset ``biloc``, random weights: latency does not depend on the values; written as a deploy
   file with the shipped model's metadata), each at K = 1 and K = 8;
 - clouds: sim-town tiny's test drive at the model's 0.4 s scan period (HDL-32E layout, decimated to 512 firings);
-- pipeline alone: ``OnlineLocalizer.push`` on the same clouds in this process, pinned to core 0, before the node runs;
+- pipeline alone: CDR -> ``OnlineLocalizer.push`` on the same clouds in a fresh process on core 0, before the node;
 - node: the clouds published one at a time (the next after the previous pose arrived), so nothing queues: the node's
   own receive -> publish latency (its /diagnostics, steady clock) and the client's publish -> pose received;
 - overload (paper scale, K = 8): the clouds published at twice the rate the paced run sustained; the counters
@@ -65,23 +65,32 @@ def paper_scale_model(path: Path) -> Path:
     return path
 
 
-def pipeline_alone(model: Path, k: int, clouds: list[bytes]) -> dict[str, float]:
-    """p50 / p99 ms of ``OnlineLocalizer.push`` (projection + encode + decode) per scan, this process on core 0."""
+def pipeline_alone(model: Path, k: int, clouds: list[bytes], work: Path) -> dict[str, float]:
+    """p50 / p99 ms of ``OnlineLocalizer.push`` (projection + encode + decode) per scan, in a fresh process on core 0
+    (the node's conditions: ``taskset -c 0``, threads 1), the first push left out (one-off costs)."""
+    np.savez(work / "clouds.npz", *[np.frombuffer(c, np.uint8) for c in clouds])
+    cmd = ["taskset", "-c", "0", sys.executable, __file__, "--pipeline-only", str(model), str(k), str(work)]
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _pipeline_only(model: str, k: int, work: Path) -> None:
     from biloc_core.inference import Estimate, LocalizerSettings, OnlineLocalizer
     from biloc_ros.cloud_input import decode_points, read_header
 
-    os.sched_setaffinity(0, {0})
+    with np.load(work / "clouds.npz", allow_pickle=False) as z:
+        clouds = [z[f"arr_{i}"].tobytes() for i in range(len(z.files))]
     loc = OnlineLocalizer.from_file(model, LocalizerSettings(hypotheses=k, threads=1))
     times = []
     for raw in clouds:
-        h = read_header(raw)
         t0 = time.perf_counter()
+        h = read_header(raw)
         out = loc.push(decode_points(h, 10**8), h.stamp_ns)
         times.append((time.perf_counter() - t0) * 1e3)
         assert isinstance(out, Estimate), out
-    os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
-    a = np.asarray(times[1:])  # the first push pays one-off costs
-    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+    a = np.asarray(times[1:])
+    print(json.dumps({"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}))
 
 
 class NodeRun:
@@ -172,8 +181,9 @@ def markdown(res: dict) -> str:
         f"CPU: {res['cpu']} (kernel path {res['kernel_path']}); node on one core (taskset core 0, threads 1), "
         f"client on core 1; sim-town tiny clouds ({res['points_per_cloud']} points), {res['scans']} scans per row "
         "(the first left out), published one at a time. Receive -> publish is the node's own /diagnostics figure "
-        "(steady clock); publish -> pose is the client's; the pipeline alone is OnlineLocalizer.push in the "
-        "benchmark process on the same core, same clouds, same run.",
+        "(steady clock; the first scan after configure, which pays one-off costs, left out); publish -> pose is the "
+        "client's; the pipeline alone is CDR decode + OnlineLocalizer.push in a fresh process on the same core, "
+        "same clouds, same run (its first push left out).",
         "",
         "| model | K | pipeline alone p50 / p99 (ms) | node receive -> publish p50 / p99 (ms) | client publish -> pose "
         "p50 / p99 (ms) | node / pipeline (p50) |",
@@ -206,7 +216,11 @@ def main() -> int:
     ap.add_argument("--scans", type=int, default=24, help="scans per latency row (default 24)")
     ap.add_argument("--overload-scans", type=int, default=60, help="scans of the overload run (default 60)")
     ap.add_argument("--out", type=Path, default=REPO / "docs/results/node_latency.json")
+    ap.add_argument("--pipeline-only", nargs=3, metavar=("MODEL", "K", "DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.pipeline_only:
+        _pipeline_only(args.pipeline_only[0], int(args.pipeline_only[1]), Path(args.pipeline_only[2]))
+        return 0
 
     import ros_harness
     from localizer_harness import PERIOD_NS, make_drive, restamp
@@ -235,8 +249,7 @@ def main() -> int:
         for k in (1, 8):
             t0 = time.time_ns()
             clouds = [restamp(drive.clouds[i % n_drive], t0 + i * PERIOD_NS) for i in range(args.scans)]
-            pipe = pipeline_alone(model, k, clouds)
-            os.sched_setaffinity(0, {1 % (os.cpu_count() or 1)})
+            pipe = pipeline_alone(model, k, clouds, tmp)
             run = NodeRun(client, model, k, f"/bench{run_id}")
             run_id += 1
             node = paced(run, [restamp(c, t0 + 10**12 + i * PERIOD_NS) for i, c in enumerate(clouds)])
