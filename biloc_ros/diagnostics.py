@@ -8,7 +8,9 @@ are also counted by defect (:data:`biloc_ros.cloud_input.DEFECTS`).
 Times: ``latency`` = receive (the subscription callback) -> the pose published, on the steady clock (the first
 localized scan after configure is reported on its own, ``first scan latency``: it pays one-off costs such as
 rosbags generating its deserializer and the kernels' first calls);
-``input_delay`` = the node's clock at receive minus the header stamp (sim time under ``use_sim_time``);
+``processing cpu`` = the worker thread's CPU time per localized scan (decode of the message to the pose published:
+less sensitive than wall time to other processes on the core); ``input_delay`` = the node's clock at receive minus
+the header stamp (sim time under ``use_sim_time``);
 ``queue wait`` = receive -> the worker starting on the scan (steady clock: the age the node adds before it works on a
 scan, independent of how the clouds are stamped), reported per diagnostics period so that a growing trend under
 overload shows.
@@ -53,6 +55,7 @@ class NodeStats:
             self.ambiguous = 0
             self.latency_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
             self.input_delay_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
+            self.cpu_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
             self._start_age_ms: list[float] = []
             self.last_spread_m = float("nan")
             self.last_outcome = ""
@@ -80,7 +83,7 @@ class NodeStats:
             self._start_age_ms.append(queue_wait_ms)
             self.input_delay_ms.append(input_delay_ms)
 
-    def on_localized(self, latency_ms: float, spread_m: float, ambiguous: bool) -> None:
+    def on_localized(self, latency_ms: float, spread_m: float, ambiguous: bool, cpu_ms: float = float("nan")) -> None:
         with self._lock:
             self.localized += 1
             self.in_flight -= 1
@@ -88,6 +91,7 @@ class NodeStats:
                 self.first_latency_ms = latency_ms
             else:
                 self.latency_ms.append(latency_ms)
+                self.cpu_ms.append(cpu_ms)
             self.last_spread_m = spread_m
             self.ambiguous += int(ambiguous)
             self.last_outcome = "ambiguous" if ambiguous else "localized"
@@ -111,6 +115,7 @@ class NodeStats:
             for k, v in sorted(self.malformed.items()):
                 out[f"malformed {k}"] = str(v)
             out.update(_percentiles("latency", self.latency_ms))
+            out.update(_percentiles("processing cpu", self.cpu_ms))
             out["first scan latency (ms)"] = _fmt(self.first_latency_ms)
             out.update(_percentiles("input delay", self.input_delay_ms))
             out["queue wait p50 (ms)"] = _fmt(np.percentile(ages, 50)) if ages else "nan"

@@ -360,6 +360,7 @@ class LocalizerNode(LifecycleNode):
     def _process(self, scan: _Scan, decode: bool) -> None:
         assert self.loc is not None and self.opts is not None and self.settings is not None
         assert self._stamps is not None
+        cpu0 = time.thread_time()
         try:
             header = read_header(scan.raw)
         except MalformedCloud as err:
@@ -403,7 +404,12 @@ class LocalizerNode(LifecycleNode):
                 f"scan at {stamp_ns * 1e-9:.3f} s: the stamps jumped ({result.reset}), the window starts anew",
             )
         self._publish(result)
-        self.stats.on_localized((time.monotonic() - scan.recv_mono) * 1e3, result.spread_m, result.ambiguous)
+        self.stats.on_localized(
+            (time.monotonic() - scan.recv_mono) * 1e3,
+            result.spread_m,
+            result.ambiguous,
+            cpu_ms=(time.thread_time() - cpu0) * 1e3,
+        )
 
     def _drop_malformed(self, err: MalformedCloud) -> None:
         self.stats.on_drop(DropReason.MALFORMED, defect=err.kind)

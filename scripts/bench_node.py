@@ -12,7 +12,8 @@ What it does, on ONE core for the node (``taskset`` core 0, ``threads: 1``; the 
   and a paper-scale one (preset ``biloc``, random weights: latency does not depend on the values; written as a deploy
   file with the shipped model's metadata), each at K = 1 and K = 8;
 - clouds: sim-town tiny's test drive at the model's 0.4 s scan period (HDL-32E layout, decimated to 512 firings);
-- pipeline alone: CDR -> ``OnlineLocalizer.push`` on the same clouds in a fresh process on core 0, before the node;
+- pipeline alone: CDR -> ``OnlineLocalizer.push`` on the same clouds in a fresh process on core 0, before the node,
+  with the same 50 ms idle gap before each scan as the node's paced run;
 - node: the clouds published one at a time (the next after the previous pose arrived), so nothing queues: the node's
   own receive -> publish latency (its /diagnostics, steady clock) and the client's publish -> pose received;
 - overload (paper scale, K = 8): the clouds published at twice the rate the paced run sustained; the counters
@@ -39,6 +40,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))
 SHIPPED = REPO / "docs/results/standard/models/biloc_s0.deploy.safetensors"
+PACE_S = 0.05  # paced runs: a scan goes out at least this long after the previous one and after its pose
 
 
 def cpu_name() -> str:
@@ -82,15 +84,19 @@ def _pipeline_only(model: str, k: int, work: Path) -> None:
     with np.load(work / "clouds.npz", allow_pickle=False) as z:
         clouds = [z[f"arr_{i}"].tobytes() for i in range(len(z.files))]
     loc = OnlineLocalizer.from_file(model, LocalizerSettings(hypotheses=k, threads=1))
-    times = []
+    times, cpu = [], []
     for raw in clouds:
-        t0 = time.perf_counter()
+        time.sleep(PACE_S)  # paced as the node's clouds are: the same idle gaps between scans
+        t0, c0 = time.perf_counter(), time.thread_time()
         h = read_header(raw)
         out = loc.push(decode_points(h, 10**8), h.stamp_ns)
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
         assert isinstance(out, Estimate), out
-    a = np.asarray(times[1:])
-    print(json.dumps({"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}))
+    a, c = np.asarray(times[1:]), np.asarray(cpu[1:])
+    res = {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+    res.update({"cpu_p50_ms": float(np.percentile(c, 50)), "cpu_p99_ms": float(np.percentile(c, 99))})
+    print(json.dumps(res))
 
 
 class NodeRun:
@@ -137,12 +143,14 @@ def paced(run: NodeRun, clouds: list[bytes]) -> dict[str, float]:
         run.pub.publish(raw)
         run.client.spin_until(lambda i=i: len(run.poses) > i, 300, f"pose {i}")
         client_ms.append((run.poses[i][0] - t0) * 1e3)
-        run.client.spin_until(lambda t0=t0: time.monotonic() - t0 >= 0.05, 5)  # 50 ms apart at least
+        run.client.spin_until(lambda t0=t0: time.monotonic() - t0 >= PACE_S, 5)  # PACE_S apart at least
     rep = run.wait_counted(len(clouds))
     c = np.asarray(client_ms[1:])
     return {
         "node_p50_ms": float(rep["latency p50 (ms)"]),
         "node_p99_ms": float(rep["latency p99 (ms)"]),
+        "node_cpu_p50_ms": float(rep["processing cpu p50 (ms)"]),
+        "node_cpu_p99_ms": float(rep["processing cpu p99 (ms)"]),
         "client_p50_ms": float(np.percentile(c, 50)),
         "client_p99_ms": float(np.percentile(c, 99)),
         "localized": int(rep["scans localized"]),
@@ -186,15 +194,15 @@ def markdown(res: dict) -> str:
         "same clouds, same run (its first push left out).",
         "",
         "| model | K | pipeline alone p50 / p99 (ms) | node receive -> publish p50 / p99 (ms) | client publish -> pose "
-        "p50 / p99 (ms) | node / pipeline (p50) |",
-        "|---|---|---|---|---|---|",
+        "p50 / p99 (ms) | node / pipeline (p50) | CPU per scan, pipeline / node worker p50 (ms) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in res["rows"]:
         p, n = row["pipeline"], row["node"]
         lines.append(
             f"| {row['model']} | {row['k']} | {p['p50_ms']:.1f} / {p['p99_ms']:.1f} | {n['node_p50_ms']:.1f} / "
             f"{n['node_p99_ms']:.1f} | {n['client_p50_ms']:.1f} / {n['client_p99_ms']:.1f} | "
-            f"{n['node_p50_ms'] / p['p50_ms']:.2f}x |"
+            f"{n['node_p50_ms'] / p['p50_ms']:.2f}x | {p['cpu_p50_ms']:.1f} / {n['node_cpu_p50_ms']:.1f} |"
         )
     o = res["overload"]
     lines += [
