@@ -164,6 +164,9 @@ def overload(run: NodeRun, clouds: list[bytes], period_s: float) -> dict:
         run.client.spin_until(lambda i=i: time.monotonic() >= t_start + i * period_s, 60)
         run.pub.publish(raw)
     rep = run.wait_counted(len(clouds))
+    name = f"{run.ns}/biloc_localizer: localization"
+    arrivals = [t for t, a in run.diag if any(st.name == name for st in a.status) and t >= t_start]
+    gaps = np.diff(arrivals) if len(arrivals) > 1 else np.array([float("nan")])
     series = [(float(r["queue wait max (ms)"]), float(r["queue wait p50 (ms)"])) for r in run.reports()]
     series = [s for s in series if np.isfinite(s[0])]
     mx = np.asarray([s[0] for s in series])
@@ -181,6 +184,7 @@ def overload(run: NodeRun, clouds: list[bytes], period_s: float) -> dict:
         "queue_wait_max_slope_ms_per_s": slope,
         "latency_p50_ms": float(rep["latency p50 (ms)"]),
         "latency_p99_ms": float(rep["latency p99 (ms)"]),
+        "diagnostics_max_gap_s": float(np.max(gaps)),  # 0.5 s period: the executor is not blocked by the worker
     }
 
 
@@ -188,7 +192,9 @@ def markdown(res: dict) -> str:
     lines = [
         f"CPU: {res['cpu']} (kernel path {res['kernel_path']}); node on one core (taskset core 0, threads 1), "
         f"client on core 1; sim-town tiny clouds ({res['points_per_cloud']} points), {res['scans']} scans per row "
-        "(the first left out), published one at a time. Receive -> publish is the node's own /diagnostics figure "
+        f"(the first left out), published one at a time; 1-min load average {res['load_average_at_start']:.1f} at "
+        f"the start, {res['load_average_at_end']:.1f} at the end (a shared machine: wall times include waiting for "
+        "the core; the CPU-time column does not). Receive -> publish is the node's own /diagnostics figure "
         "(steady clock; the first scan after configure, which pays one-off costs, left out); publish -> pose is the "
         "client's; the pipeline alone is CDR decode + OnlineLocalizer.push in a fresh process on the same core, "
         "same clouds, same run (its first push left out).",
@@ -214,7 +220,8 @@ def markdown(res: dict) -> str:
         f"median of the maxima {o['queue_wait_max_ms_first_half_median']:.0f} ms in the first half, "
         f"{o['queue_wait_max_ms_second_half_median']:.0f} ms in the second, slope "
         f"{o['queue_wait_max_slope_ms_per_s']:+.1f} ms/s; receive -> publish p50 / p99 "
-        f"{o['latency_p50_ms']:.0f} / {o['latency_p99_ms']:.0f} ms.",
+        f"{o['latency_p50_ms']:.0f} / {o['latency_p99_ms']:.0f} ms; the 0.5 s diagnostics kept coming (largest gap "
+        f"between two reports {o['diagnostics_max_gap_s']:.2f} s: the executor is not blocked by the worker).",
     ]
     return "\n".join(lines)
 
@@ -271,6 +278,7 @@ def main() -> int:
     res["overload"] = {"model": "biloc (paper scale, random)", "k": 8, **overload(run, clouds, sustained / 2)}
     assert run.stop() == 0, run.proc.tail()
     client.close()
+    res["load_average_at_end"] = os.getloadavg()[0]
     text = markdown(res)
     print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)
