@@ -31,7 +31,9 @@ is joined before the node is destroyed.
 
 from __future__ import annotations
 
+import argparse
 import sys
+import textwrap
 import threading
 import time
 from collections import deque
@@ -42,7 +44,14 @@ import numpy as np
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from biloc_core.errors import BilocError, ModelFileError
-from biloc_core.inference import DropReason, Estimate, LocalizerSettings, NoEstimate, OnlineLocalizer
+from biloc_core.inference import (
+    DropReason,
+    Estimate,
+    LocalizerSettings,
+    NoEstimate,
+    OnlineLocalizer,
+    setting_specs,
+)
 from biloc_core.inference.stamps import StampCorrection
 from biloc_ros import params, rawmsg, signals, transforms
 from biloc_ros.cloud_input import MalformedCloud, decode_points, read_header
@@ -603,10 +612,34 @@ def _make_node(stop: signals.Stop) -> LocalizerNode:
     return node
 
 
+EPILOG = """\
+parameters (all read at configure; defaults and ranges in share/biloc_ros/config/localizer.yaml):
+{params}
+
+examples:
+  ros2 run biloc_ros localizer --ros-args -p model:=/path/to/model.deploy.safetensors
+  ros2 run biloc_ros localizer --ros-args --params-file localizer.yaml -r velodyne_points:=/ouster/points
+  ros2 run biloc_ros localizer --ros-args -p autostart:=false      # then: lifecycle configure / activate
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    names = [s.name for s in setting_specs()] + [p.name for p in params.NODE_PARAMS]
+    return argparse.ArgumentParser(
+        prog="localizer",
+        description="BiLoc localizer node (lifecycle node biloc_localizer): PointCloud2 on velodyne_points -> pose "
+        "with covariance on pose, pose_hypotheses, optionally odom and /tf; /diagnostics; ~/reset.",
+        epilog=EPILOG.format(params=textwrap.fill(", ".join(names), 110, initial_indent="  ", subsequent_indent="  ")),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ros2 run biloc_ros localizer [--ros-args ...]``; returns the exit code."""
+    own, ros = signals.split_ros_args(sys.argv if argv is None else argv)
+    build_parser().parse_args(own[1:])  # --help; anything else outside --ros-args is an error (exit 2)
     rawmsg.use_shm_profile_by_default()
-    return signals.run(_make_node, argv if argv is not None else sys.argv, on_shutdown=LocalizerNode.close)
+    return signals.run(_make_node, ros, on_shutdown=LocalizerNode.close)
 
 
 if __name__ == "__main__":

@@ -172,3 +172,46 @@ def test_empty_clouds_do_not_use_up_the_sensor_check(one_thread):
     )
     out = loc.push(no_ring, 4 * 400_000_000)
     assert not isinstance(out, Estimate) and out.reason is DropReason.SENSOR_MISMATCH and "ring" in out.detail
+
+
+def test_help_exits_0_without_starting(capsys):
+    from biloc_ros.localizer import main
+
+    with pytest.raises(SystemExit) as err:
+        main(["localizer", "--help"])
+    assert err.value.code == 0 and "cloud_reliability" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as err:
+        main(["localizer", "--bogus", "--ros-args", "-p", "hypotheses:=2"])
+    assert err.value.code == 2
+
+
+def test_parameters_are_declared_with_ranges_and_read_into_settings():
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from biloc_ros.localizer import LocalizerNode
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        ext = [0.1, 0.2, 1.5, 1.0, 0.0, 0.0, 0.0]
+        node = LocalizerNode(
+            context=ctx,
+            parameter_overrides=[Parameter("extrinsic", value=ext), Parameter("hypotheses", value=3)],
+        )
+        try:
+            s = params.read_settings(node)
+            assert s.extrinsic == tuple(ext) and s.hypotheses == 3 and s.image_dtype == "float16"
+            d = node.describe_parameter("hypotheses")
+            assert (d.integer_range[0].from_value, d.integer_range[0].to_value) == (1, 256)
+            assert "K diffusion samples" in d.description
+            assert node.describe_parameter("tf_mode").additional_constraints == "one of: map_to_base, map_to_odom"
+            assert node.describe_parameter("max_gap_s").floating_point_range[0].to_value == 86400.0
+            ok = node.set_parameters([Parameter("hypotheses", value=0)])[0]
+            assert not ok.successful, "out of its declared range"
+            assert params.read_node_options(node).tf_mode == "map_to_base"
+            assert node.status().level == 1 and "unconfigured" in node.status().message
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
