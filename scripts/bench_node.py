@@ -253,6 +253,7 @@ def main() -> int:
 
     points = int(typestore().deserialize_cdr(drive.clouds[0], POINTCLOUD2).width)
     res: dict = {
+        "load_average_at_start": os.getloadavg()[0],
         "cpu": cpu_name(),
         "kernel_path": kernels.resolve_path(None),
         "scans": args.scans,
@@ -279,9 +280,10 @@ def main() -> int:
     assert run.stop() == 0, run.proc.tail()
     client.close()
     res["load_average_at_end"] = os.getloadavg()[0]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=2) + "\n")
     text = markdown(res)
     print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({**res, "markdown": text}, indent=2) + "\n")
     return 0
 
