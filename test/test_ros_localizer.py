@@ -241,3 +241,13 @@ def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags)
         assert level == 1 and "inactive" in message and len(poses) == before
         assert proc.stop(signal.SIGTERM) == 0, proc.tail()
     assert "Traceback" not in proc.output
+
+
+def test_a_model_that_does_not_load_ends_the_node_with_exit_2(ros_prefix, tmp_path):
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\0" * 64)
+    proc = start_localizer(ros_prefix, "-p", f"model:={junk}")
+    with proc:
+        assert proc.wait(timeout=120) == 2
+    assert f"localizer: error: configure failed: {str(junk)!r} is not a readable safetensors file" in proc.output
+    assert "Traceback" not in proc.output
