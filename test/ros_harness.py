@@ -6,13 +6,17 @@ Fixtures built on it live in conftest.py (``ros_prefix``, ``ros_client``, ``tf2_
 - :func:`colcon_build` / :class:`RosPrefix`: ``python -m colcon build`` of the repository into a temporary prefix
   (nothing written to the repository), the environment children need (``RosPrefix.env``), and
   :meth:`RosPrefix.executable` (``ros2 run`` resolution: ``ament_index get_package_prefix(pkg)/lib/pkg/exe``).
-- :func:`configure_dds_env`: ROS_DOMAIN_ID unique per run, localhost-only discovery and the large-SHM Fast DDS profile
-  in ``os.environ``, before any ``rclpy.init``.
-- :class:`Proc`: a started executable whose output is collected line by line; ``wait_for(regex)``, ``stop()``
-  (SIGINT, then SIGTERM, then SIGKILL + ``fastdds shm clean``), ``tail()``.
-- :class:`RosClient`: a per-test rclpy Context, node and executor; ``spin_until(predicate)``, raw publishers and
-  collecting subscriptions, and waits on matches (never fixed sleeps).
-- :func:`build_tf2_msgs`: the tf2_msgs stand-in interface package (TFMessage only) built from the pip build wheels.
+- :func:`configure_dds_env` + :func:`loopback_shm_profile`: ROS_DOMAIN_ID unique per run (BILOC_TEST_DOMAIN_ID
+  overrides), localhost-only discovery and the shipped large-SHM Fast DDS profile limited to loopback, in
+  ``os.environ`` before any ``rclpy.init``.
+- :class:`Proc`: a started executable whose output is collected line by line; ``wait_for(regex)``, ``wait()``,
+  ``stop(sig)`` (then SIGTERM, then SIGKILL + ``fastdds shm clean``; ``signals_sent`` shows an escalation), ``tail()``.
+- :class:`RosClient`: a per-test rclpy Context, node and executor; ``spin_until(predicate)``, ``collect`` (messages
+  or raw bytes with their receive times), ``publisher`` / ``publish_when_matched``, ``call`` (services), and waits on
+  matches (never fixed sleeps). :func:`cloud_cdr` builds PointCloud2 CDR bytes; :func:`same_payload` /
+  :func:`assert_same_payloads` compare what arrived with what was sent.
+- :func:`build_tf2_msgs`: the tf2_msgs stand-in interface package (TFMessage only) built from the pip build wheels;
+  :meth:`Tf2Msgs.activate` (this process) and :meth:`Tf2Msgs.with_env` (children) make it importable.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from biloc_ros.rawmsg import cloud_cdr  # noqa: F401  (re-exported: the tests' cloud builder)
 
 REPO = Path(__file__).resolve().parents[1]
 PKG = "biloc_ros"
@@ -276,25 +282,6 @@ class Proc:
     def __exit__(self, *_exc: object) -> None:
         if self.popen.poll() is None:
             self.stop()
-
-
-def cloud_cdr(
-    stamp_ns: int,
-    frame_id: str,
-    xyz: Any,
-    intensity: Any = None,
-    ring: Any = None,
-    time_s: Any = None,
-) -> bytes:
-    """A sensor_msgs/PointCloud2 as ROS 2 CDR bytes (what ``publish(bytes)`` sends), in the velodyne driver's
-    layout: xyz (N, 3) metres, intensity / ring / time_s (N,) or None (a None field is left out of the cloud).
-    Built with the core's own encoder (biloc_core.pointcloud.encode_xyzirt, biloc_core.bags.messages)."""
-    from biloc_core.bags.messages import POINTCLOUD2, make_pointcloud2, typestore
-    from biloc_core.pointcloud import encode_xyzirt
-
-    fields, step, data = encode_xyzirt(xyz, intensity, ring, time_s)
-    msg = make_pointcloud2(stamp_ns, frame_id, fields, step, data)
-    return bytes(typestore().serialize_cdr(msg, POINTCLOUD2))
 
 
 def same_payload(received: bytes, sent: bytes) -> bool:
