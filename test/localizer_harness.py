@@ -201,3 +201,21 @@ def set_parameters(client: Any, node_fqn: str, values: dict[str, Any]) -> list[b
 
 def pose_stamp_ns(msg: Any) -> int:
     return msg.header.stamp.sec * S + msg.header.stamp.nanosec
+
+
+def end_stamped(raw: bytes, stamp_ns: int) -> tuple[bytes, int]:
+    """The cloud re-stamped at its sweep's END, as the ROS velodyne driver stamps: per-point ``time`` shifted to run
+    up to 0, the header stamp moved by the last point's time. ``stamp_ns`` is the sweep start; returns (CDR, the new
+    header stamp)."""
+    from biloc_core.pointcloud import Field, structured_dtype
+
+    ts = typestore()
+    msg = ts.deserialize_cdr(raw, POINTCLOUD2)
+    fields = [Field(f.name, f.offset, f.datatype, f.count) for f in msg.fields]
+    pts = np.array(msg.data, np.uint8).view(structured_dtype(fields, int(msg.point_step), bool(msg.is_bigendian)))
+    t_max = float(pts["time"].max())
+    pts["time"] = pts["time"] - np.float32(t_max)
+    end_ns = stamp_ns + int(round(t_max * 1e9))
+    header = dataclasses.replace(msg.header, stamp=make_time(end_ns))
+    out = dataclasses.replace(msg, header=header, data=pts.view(np.uint8).reshape(-1))
+    return bytes(ts.serialize_cdr(out, POINTCLOUD2)), end_ns

@@ -18,6 +18,7 @@ from localizer_harness import (
     bad_clouds,
     call,
     change_state,
+    end_stamped,
     get_state,
     make_drive,
     params_file,
@@ -160,10 +161,16 @@ def test_poses_equal_the_pipeline_and_bad_input_is_dropped_and_counted(ros_prefi
         assert cause in out, cause
 
 
-def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags):
+def _first_point_time(raw: bytes) -> float:
+    h = read_header(raw)
+    return float(decode_points(h, 10**7).time.min())
+
+
+def test_lifecycle_real_bags_sensor_check_and_stamp_convention(ros_prefix, ros_client, real_bags, drive):
     """autostart false: a model that does not load fails configure; then each real bag with its expected status:
     the model's HDL-32E against a VLP-32C and three Ouster sensors is a sensor mismatch (one ERROR), and with the
-    sensor's own preset the scans are localized (the Ouster topic remapped)."""
+    sensor's own preset the scans are localized (the Ouster topic remapped); sweep-end stamps are moved to the
+    model's sweep-start convention."""
     from rosbags.highlevel import AnyReader
 
     PointCloud2, PoseCov, _ = _msgs()
@@ -232,6 +239,24 @@ def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags)
             assert (level, message, n) == (0, "localizing", expected), (bag, message, values)
             assert values["ring mapping"] == sensor and values["model sensor"] == "hdl32e"
         assert "maps rings to rows instead of the model's 'hdl32e'" in proc.output
+
+        # the stamp convention: sweep-END-stamped clouds (velodyne driver style) for a model trained on sweep-start
+        # stamps: each pose is stamped at its sweep's start (header stamp + the first point's time)
+        assert change_state(ros_client, node, "deactivate") and change_state(ros_client, node, "cleanup")
+        assert all(set_parameters(ros_client, node, {"sensor": ""}))
+        assert change_state(ros_client, node, "configure") and change_state(ros_client, node, "activate")
+        before, t0 = len(poses), time.time_ns()
+        starts = [t0 + k * PERIOD_NS for k in range(3)]
+        for k, st in enumerate(starts):
+            raw, end_ns = end_stamped(drive.clouds[k], st)
+            assert end_ns > st + 50_000_000  # a sweep of ~0.1 s
+            pub.publish(raw)
+            ros_client.spin_until(lambda k=k: len(poses) > before + k, what=f"end-stamped pose {k}")
+        # the sweep's start: the original stamp plus its first point's time (float32 times: ~10 ns resolution)
+        want = [st + round(_first_point_time(drive.clouds[k]) * 1e9) for k, st in enumerate(starts)]
+        got = [pose_stamp_ns(m) for _, m in poses[before:]]
+        assert all(abs(g - w) <= 100 for g, w in zip(got, want, strict=True)), (got, want)
+        proc.wait_for(r"the clouds are stamped at the sweep end .* the model was trained on sweep-start stamps")
 
         # inactive: clouds are counted, not localized
         assert change_state(ros_client, node, "deactivate")
