@@ -28,7 +28,7 @@ from localizer_harness import (
     start_localizer,
 )
 
-from biloc_core.inference import Estimate, LocalizerSettings, OnlineLocalizer
+from biloc_core.inference import FLOOR_M2, Estimate, LocalizerSettings, OnlineLocalizer
 from biloc_ros.cloud_input import decode_points, read_header
 
 N_GOOD = 14
@@ -257,6 +257,21 @@ def test_lifecycle_real_bags_sensor_check_and_stamp_convention(ros_prefix, ros_c
         got = [pose_stamp_ns(m) for _, m in poses[before:]]
         assert all(abs(g - w) <= 100 for g, w in zip(got, want, strict=True)), (got, want)
         proc.wait_for(r"the clouds are stamped at the sweep end .* the model was trained on sweep-start stamps")
+
+        # ambiguity: with a 0 m threshold every K = 8 estimate is ambiguous: published with its (large) covariance,
+        # status WARN
+        assert change_state(ros_client, node, "deactivate") and change_state(ros_client, node, "cleanup")
+        assert all(set_parameters(ros_client, node, {"ambiguity_threshold_m": 0.0}))
+        assert change_state(ros_client, node, "configure") and change_state(ros_client, node, "activate")
+        before, mark = len(poses), diag.mark()
+        pub.publish(restamp(drive.clouds[0], time.time_ns()))
+        ros_client.spin_until(lambda: len(poses) > before, what="the ambiguous pose")
+        level, message, values = diag.wait(lambda lv, m, v: v.get("scans localized") == "1", since=mark)
+        spread = float(values["hypothesis spread (m)"])
+        assert level == 1 and message.startswith(f"ambiguous: hypotheses spread {spread:.2f} m"), message
+        assert values["ambiguous estimates"] == "1" and spread > 0
+        cov = np.asarray(poses[-1][1].pose.covariance).reshape(6, 6)
+        assert cov[0, 0] + cov[1, 1] + cov[2, 2] == pytest.approx(spread**2 * 8 / 7 + 3 * FLOOR_M2, rel=1e-2)
 
         # inactive: clouds are counted, not localized
         assert change_state(ros_client, node, "deactivate")
