@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from biloc_core.errors import ConfigError
+from biloc_core.window_rule import WINDOW
 
 BOPS_PER_OP = 64
 PARTS = ("encoder", "decoder")
@@ -232,8 +233,6 @@ def measure_model(
     fixed x_T, in eval mode, counting MACs with hooks. Frames are encoded independently, so the per-scan encoder
     cost is the window's divided by ``frames`` (exact: every site's MACs scale with the batch).
     """
-    from biloc_core.models.localizer import WINDOW
-
     if frames != WINDOW:
         raise ConfigError(f"a window has {WINDOW} frames, got frames={frames}")
     was_training = model.training

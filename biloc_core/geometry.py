@@ -8,6 +8,7 @@ Conventions (one place for the whole project):
 - Homogeneous matrices are (..., 4, 4) float64.
 - Euler angles: ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (intrinsic z-y'-x'', as NCLT and the Oxford SDK use), radians.
 - log q (DiffLoc's rotation parameterisation): with q_w >= 0, ``log q = arccos(q_w) * q_v / |q_v|`` (3,), radians.
+- A pose vector (what the models predict) is ``[t (3), log q (3)]``: :data:`POSE_DIM` values.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 from biloc_core.errors import PoseError
 
 _EPS = 1e-12
+POSE_DIM = 6  # a pose vector [t (3) metres, log q (3) radians]
 
 
 def as_f64(a: np.ndarray | list | tuple) -> np.ndarray:

@@ -63,9 +63,11 @@ from biloc_core.binary.quantizers import (
 )
 from biloc_core.deploy.layers import FoldedBatchNorm, KernelAV, KernelConv2d, KernelLinear, KernelQK, _u64
 from biloc_core.diffusion import DiffusionSchedule, ddim_timesteps, x0_bounds
+from biloc_core.geometry import POSE_DIM
 from biloc_core.models.bhvit import MSGDC, MSMHA, MSGDCBlock, MSMHABlock, ShiftBranches
-from biloc_core.models.denoiser import POSE_DIM, HarmonicEmbedding, PoseDenoiser, TimeEmbedding
-from biloc_core.models.localizer import WINDOW, Localizer
+from biloc_core.models.denoiser import HarmonicEmbedding, PoseDenoiser, TimeEmbedding
+from biloc_core.models.localizer import Localizer
+from biloc_core.window_rule import WINDOW
 
 __all__ = ["fuse_runtime"]
 

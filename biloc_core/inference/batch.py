@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
-from biloc_core.models.denoiser import POSE_DIM
+from biloc_core.geometry import POSE_DIM
 from biloc_core.seeding import mix_seed
 from biloc_core.window_rule import WINDOW
 

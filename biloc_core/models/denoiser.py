@@ -31,9 +31,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from biloc_core.errors import ConfigError
+from biloc_core.geometry import POSE_DIM
 from biloc_core.models.ops import Matmul
-
-POSE_DIM = 6
 
 
 class HarmonicEmbedding(nn.Module):

@@ -17,7 +17,8 @@ from torch import nn
 
 from biloc_core.diffusion import DiffusionSchedule, check_prediction, x0_bounds
 from biloc_core.errors import ConfigError
-from biloc_core.models.denoiser import POSE_DIM, PoseDenoiser
+from biloc_core.geometry import POSE_DIM
+from biloc_core.models.denoiser import PoseDenoiser
 from biloc_core.models.poses import PoseStats
 from biloc_core.window_rule import WINDOW
 
