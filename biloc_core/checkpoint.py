@@ -26,9 +26,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, safe_open, save_file
 
+from biloc_core import safetensors_io
 from biloc_core.errors import ModelFileError
 
 FORMAT = "biloc-checkpoint/1"
@@ -137,57 +136,19 @@ def save_checkpoint(path: str | os.PathLike, ckpt: Checkpoint) -> None:
         "progress": json.dumps(ckpt.progress),
         "git": json.dumps(ckpt.git),
     }
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        publish_mode(tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    try:  # make the rename durable
-        dfd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-
-
-def publish_mode(path: str | os.PathLike) -> None:
-    """Give a written file the mode an ordinary ``open()`` would (0666 less the umask: 0644 by default).
-    safetensors creates its files 0600, which hides checkpoints and model files from other users of a shared
-    run folder (and from a ROS node running as another user)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(path, 0o666 & ~mask)
+    safetensors_io.write_file(path, tensors, metadata)
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """The decoded JSON metadata of a checkpoint, without reading its tensors."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ModelFileError(f"checkpoint {path!r} does not exist")
-    try:
-        with safe_open(path, framework="pt") as fh:
-            meta = fh.metadata() or {}
-    except (SafetensorError, OSError, ValueError) as err:
-        raise ModelFileError(f"{path!r} is not a readable safetensors file: {err}") from err
-    if meta.get("format") != FORMAT:
-        raise ModelFileError(f"{path!r}: expected format {FORMAT!r}, found {meta.get('format')!r}")
-    return {k: (json.loads(v) if k != "format" else v) for k, v in meta.items()}
+    meta = safetensors_io.read_metadata(path, FORMAT, "checkpoint")
+    return {k: (safetensors_io.json_entry(meta, k, path) if k != "format" else v) for k, v in meta.items()}
 
 
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """Read a checkpoint written by :func:`save_checkpoint` (safetensors only; nothing is unpickled)."""
     meta = read_metadata(path)
-    tensors = load_file(os.fspath(path))
+    tensors = safetensors_io.read_tensors(path)
     model, aux, extra = {}, {}, {}
     opt_tensors: dict[int, dict[str, Any]] = {}
     rng: dict[str, Any] = dict(meta.get("rng") or {})

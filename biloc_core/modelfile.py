@@ -32,7 +32,7 @@ from typing import Any
 
 import torch
 
-from biloc_core.checkpoint import publish_mode
+from biloc_core import safetensors_io
 from biloc_core.errors import BilocError, ModelFileError
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.poses import PoseStats
@@ -190,41 +190,14 @@ class ModelInfo:
 
 def save_model(path: str | os.PathLike, model: Localizer, info: ModelInfo) -> None:
     """Write ``model``'s weights and ``info`` atomically to ``path`` (safetensors)."""
-    from safetensors.torch import save_file
-
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
-    metadata = {"format": FORMAT, "biloc": json.dumps(info.to_dict())}
-    p = os.fspath(path)
-    os.makedirs(os.path.dirname(os.path.abspath(p)), exist_ok=True)
-    tmp = f"{p}.tmp-{os.getpid()}"
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        publish_mode(tmp)
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    safetensors_io.write_file(path, tensors, {"format": FORMAT, "biloc": json.dumps(info.to_dict())})
 
 
 def read_model_info(path: str | os.PathLike) -> ModelInfo:
     """The validated metadata of a model file, without reading its tensors."""
-    from safetensors import safe_open
-
-    p = os.fspath(path)
-    if not os.path.isfile(p):
-        raise ModelFileError(f"model file {p!r} does not exist")
-    try:
-        with safe_open(p, framework="pt") as fh:
-            meta = fh.metadata() or {}
-    except Exception as err:  # safetensors raises its own and OS errors on corrupt input
-        raise ModelFileError(f"{p!r} is not a readable safetensors file: {err}") from err
-    if meta.get("format") != FORMAT:
-        raise ModelFileError(f"{p!r}: expected a model file of format {FORMAT!r}, found {meta.get('format')!r}")
-    try:
-        doc = json.loads(meta["biloc"])
-    except (KeyError, json.JSONDecodeError) as err:
-        raise ModelFileError(f"{p!r}: the 'biloc' metadata entry is missing or not JSON: {err}") from err
-    return ModelInfo.from_dict(doc)
+    meta = safetensors_io.read_metadata(path, FORMAT, "model file")
+    return ModelInfo.from_dict(safetensors_io.json_entry(meta, "biloc", path))
 
 
 def load_checked_state(model: Any, tensors: dict[str, Any], source: str, what: str) -> None:
@@ -250,24 +223,25 @@ def load_checked_state(model: Any, tensors: dict[str, Any], source: str, what: s
     model.load_state_dict(tensors)
 
 
+def set_runtime_defaults(model: Any, info: ModelInfo) -> None:
+    """Puts a loaded localizer (training model or deploy runtime) in eval mode with the pose statistics and decode
+    defaults (DDIM steps, hypotheses K) of its file's ``info``: the one place every loader ends."""
+    model.eval()
+    model.pose_stats = info.pose_stats
+    model.ddim_steps = info.ddim_steps
+    model.hypotheses = info.hypotheses
+
+
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[Localizer, ModelInfo]:
     """Rebuild the localizer of a model file (eval mode, pose statistics and decode defaults set) and its info."""
-    from safetensors.torch import load_file
-
     info = read_model_info(path)
     p = os.fspath(path)
-    try:
-        tensors = load_file(p, device=str(device))
-    except Exception as err:
-        raise ModelFileError(f"{p!r}: cannot read its tensors: {err}") from err
+    tensors = safetensors_io.read_tensors(p, device)
     try:
         model = build_model(info.model)
     except BilocError as err:
         raise ModelFileError(f"{p!r}: cannot build its architecture: {err}") from err
     load_checked_state(model, tensors, f"{p!r}", f"architecture {info.model.name!r}")
     model.to(device)
-    model.eval()
-    model.pose_stats = info.pose_stats
-    model.ddim_steps = info.ddim_steps
-    model.hypotheses = info.hypotheses
+    set_runtime_defaults(model, info)
     return model, info

@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from biloc_core import checkpoint as ckmod
+from biloc_core import safetensors_io
 from biloc_core.checkpoint import Checkpoint, capture_rng, load_checkpoint, read_metadata, restore_rng, save_checkpoint
 from biloc_core.errors import ModelFileError
 from biloc_core.optim import WarmupCosine, build_adamw
@@ -101,7 +101,7 @@ def test_atomic_write_keeps_the_previous_file_on_failure(tmp_path, monkeypatch) 
             fh.write(b"partial")
         raise OSError("disk full")
 
-    monkeypatch.setattr(ckmod, "save_file", broken)
+    monkeypatch.setattr(safetensors_io, "save_file", broken)
     with pytest.raises(OSError, match="disk full"):
         save_checkpoint(path, Checkpoint(model=model.state_dict(), progress={"epoch": 2}))
     assert path.read_bytes() == before

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from biloc_core.checkpoint import publish_mode
+from biloc_core import safetensors_io
 from biloc_core.deploy.fused import fuse_runtime
 from biloc_core.deploy.layers import (
     FoldedBatchNorm,
@@ -37,7 +37,7 @@ from biloc_core.deploy.layers import (
     fold_batchnorms,
 )
 from biloc_core.errors import BilocError, ModelFileError
-from biloc_core.modelfile import ModelInfo, load_checked_state
+from biloc_core.modelfile import ModelInfo, load_checked_state, set_runtime_defaults
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.registry import build_model
 
@@ -78,54 +78,24 @@ def to_deploy(
 
 def export_deploy(model: Localizer, info: ModelInfo, path: str | os.PathLike, threads: int = 1) -> int:
     """Writes the deploy file of ``model`` to ``path`` atomically; returns its size in bytes."""
-    from safetensors.torch import save_file
-
     dm = to_deploy(model, threads)
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in dm.state_dict().items()}
-    metadata = {"format": FORMAT, "biloc": json.dumps(info.to_dict())}
-    p = os.fspath(path)
-    os.makedirs(os.path.dirname(os.path.abspath(p)), exist_ok=True)
-    tmp = f"{p}.tmp-{os.getpid()}"
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        publish_mode(tmp)
-        os.replace(tmp, p)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return os.path.getsize(p)
+    return safetensors_io.write_file(path, tensors, {"format": FORMAT, "biloc": json.dumps(info.to_dict())})
 
 
 def load_deploy(path: str | os.PathLike, threads: int = 1) -> tuple[Localizer, ModelInfo]:
     """Rebuilds the deploy runtime of a deploy file (eval mode, pose statistics and decode defaults set)."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
     p = os.fspath(path)
-    if not os.path.isfile(p):
-        raise ModelFileError(f"deploy file {p!r} does not exist")
-    try:
-        with safe_open(p, framework="pt") as fh:
-            meta = fh.metadata() or {}
-        tensors = load_file(p)
-    except Exception as err:  # safetensors raises its own and OS errors on corrupt input
-        raise ModelFileError(f"{p!r} is not a readable safetensors file: {err}") from err
-    if meta.get("format") != FORMAT:
-        raise ModelFileError(f"{p!r}: expected a deploy file of format {FORMAT!r}, found {meta.get('format')!r}")
-    try:
-        info = ModelInfo.from_dict(json.loads(meta["biloc"]))
-    except (KeyError, json.JSONDecodeError) as err:
-        raise ModelFileError(f"{p!r}: the 'biloc' metadata entry is missing or not JSON: {err}") from err
+    meta = safetensors_io.read_metadata(p, FORMAT, "deploy file")
+    info = ModelInfo.from_dict(safetensors_io.json_entry(meta, "biloc", p))
+    tensors = safetensors_io.read_tensors(p)
     try:
         model = fold_batchnorms(convert_binary_layers(build_model(info.model), threads, empty=True), empty=True)
     except BilocError as err:
         raise ModelFileError(f"{p!r}: cannot build the deploy runtime of {info.model.name!r}: {err}") from err
     load_checked_state(model, tensors, f"{p!r}", f"the deploy runtime of {info.model.name!r}")
     fuse_runtime(model)
-    model.eval()
-    model.pose_stats = info.pose_stats
-    model.ddim_steps = info.ddim_steps
-    model.hypotheses = info.hypotheses
+    set_runtime_defaults(model, info)
     return model, info  # type: ignore[return-value]
 
 

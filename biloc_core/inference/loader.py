@@ -10,11 +10,11 @@ import os
 
 import torch
 
-from biloc_core import deploy, modelfile
+from biloc_core import deploy, kernels, modelfile, safetensors_io
 from biloc_core.checkpoint import BEST, CHECKPOINT, load_checkpoint
 from biloc_core.checkpoint import FORMAT as CHECKPOINT_FORMAT
 from biloc_core.errors import ModelFileError
-from biloc_core.modelfile import ModelInfo
+from biloc_core.modelfile import ModelInfo, set_runtime_defaults
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.registry import build_model
 
@@ -38,19 +38,7 @@ def file_format(path: str | os.PathLike) -> str:
     Raises:
         ModelFileError: the file is missing, not safetensors, or of another format.
     """
-    from safetensors import safe_open
-
-    p = os.fspath(path)
-    if not os.path.isfile(p):
-        raise ModelFileError(f"model file {p!r} does not exist")
-    try:
-        with safe_open(p, framework="pt") as fh:
-            fmt = (fh.metadata() or {}).get("format")
-    except Exception as err:  # safetensors raises its own error types on corrupt input
-        raise ModelFileError(f"{p!r} is not a readable safetensors file: {err}") from err
-    if fmt not in FORMATS:
-        raise ModelFileError(f"{p!r}: unknown file format {fmt!r}; expected one of {FORMATS}")
-    return fmt
+    return safetensors_io.read_metadata(path, FORMATS, "model file")["format"]
 
 
 def load_localizer(path: str | os.PathLike, threads: int = 1) -> tuple[Localizer, ModelInfo]:
@@ -73,17 +61,12 @@ def load_localizer(path: str | os.PathLike, threads: int = 1) -> tuple[Localizer
     missing, unexpected = model.load_state_dict(ck.model, strict=False)
     if missing or unexpected:
         raise ModelFileError(f"{p!r}: weights do not fit the model (missing {missing}, unexpected {unexpected})")
-    model.pose_stats = info.pose_stats
-    model.ddim_steps = info.ddim_steps
-    model.hypotheses = info.hypotheses
-    model.eval()
+    set_runtime_defaults(model, info)
     return model, info
 
 
 def kernel_path(model: torch.nn.Module) -> str:
     """The bit-kernel dispatch path a loaded model runs its binary layers on ("torch" for a training model)."""
-    from biloc_core import kernels
-
     if any(callable(getattr(m, "binary_macs", None)) for m in model.modules()):
         return kernels.resolve_path(None)
     return "torch"
