@@ -10,6 +10,7 @@ import torch
 
 from biloc_core import kernels as K
 from biloc_core.deploy import binary_mac_share, decision_flips, fuse_runtime, to_deploy
+from biloc_core.deploy import fused as fused_mod
 from biloc_core.deploy.fused import _DepthwiseShifts, _FusedMLP, _FusedMSGDCBlock, _FusedSelfAttention
 from biloc_core.errors import KernelError
 from biloc_core.models.bhvit import ShiftBranches
@@ -91,6 +92,27 @@ def _trained(name: str) -> torch.nn.Module:
                 mod.running_mean.normal_(0, 0.1)
                 mod.running_var.uniform_(0.5, 1.5)
     return model
+
+
+def test_the_class_swaps_are_the_docstring_table() -> None:
+    """Every swap is original -> a subclass of it, and the module docstring's table lists exactly those pairs."""
+    rows = [r for r in (line.split() for line in fused_mod.__doc__.splitlines()) if r[1:] and r[1].startswith("``_")]
+    table = {r[0].strip("`"): r[1].strip("`") for r in rows}
+    assert table == {a.__name__: b.__name__ for a, b in fused_mod.FUSED_CLASSES.items()}
+    assert all(issubclass(b, a) and b is not a for a, b in fused_mod.FUSED_CLASSES.items())
+    with pytest.raises(TypeError, match="expected a RPReLU"):
+        fused_mod._swap(torch.nn.ReLU(), fused_mod.RPReLU)
+
+
+def test_fusion_swaps_only_by_the_table() -> None:
+    model = to_deploy(build_model(get_config("biloc-t")).eval(), fuse=False)
+    before = {name: type(m) for name, m in model.named_modules()}
+    fuse_runtime(model)
+    swapped = {name: (before[name], type(m)) for name, m in model.named_modules() if name in before}
+    changed = {pair for pair in swapped.values() if pair[0] is not pair[1]}
+    table = fused_mod.FUSED_CLASSES.items()
+    assert changed and all(any(issubclass(a, k) and b is v for k, v in table) for a, b in changed)
+    assert {a for a, _ in changed} >= {fused_mod.BinarySelfAttention, fused_mod.RPReLU, fused_mod.Localizer}
 
 
 @pytest.mark.parametrize("name", ["biloc-t", "binaryvit-t"])

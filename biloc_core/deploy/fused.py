@@ -3,8 +3,31 @@
 :func:`fuse_runtime` rewrites a deploy runtime in memory (after :func:`~biloc_core.deploy.layers.convert_binary_layers`
 and :func:`~biloc_core.deploy.layers.fold_batchnorms`, once the weights are in place). It changes no parameter or
 buffer, so the state dict and the file format stay what they were, and every kernel module is still called as a
-module (cost hooks and decision hooks see every binary layer). Module classes are swapped for subclasses with a
-leaner ``forward``; what they do:
+module (cost hooks and decision hooks see every binary layer).
+
+The rule: a module that passes its fusability check (the ``_*_fusable`` functions below) has its class swapped, in
+place, for a SUBCLASS of its class with the same parameters and buffers and a leaner ``forward``; nothing else
+ever changes a module's class, and every swap goes through :func:`_swap` with this table (:data:`FUSED_CLASSES`):
+
+========================  ========================  ====================================================================
+original class            fused class               when
+========================  ========================  ====================================================================
+``BinarySelfAttention``   ``_FusedSelfAttention``   folded BNs, kernel Q / K / V / QK / AV, a quantizer, RPReLUs
+``BinaryActivation``      ``_KernelThreshold``      the Q / K / V sign binarizers (RSign, ...) of a fused attention
+``BinaryProjection``      ``_FusedProjection``      folded BN, RPReLU
+``BinaryMLP``             ``_FusedMLP``             folded BNs, RPReLUs
+``MSGDCBlock``            ``_FusedMSGDCBlock``      kernel convs, folded BNs (``_msgdc_fusable``)
+``ShiftBranches``         ``_DepthwiseShifts``      kernels no wider than the azimuth
+``TimeEmbedding``         ``_CachedTimeEmbedding``  always (every fusion empties its cache)
+``RealPatchMerging``      ``_TokenPatchMerging``    a 2 x 2 / s2 conv (``_merging_fusable``)
+``TokenNorm``             ``_ChannelLastAffine``    a folded BatchNorm
+``RPReLU``                ``_FastRPReLU``           always
+``ModuleList``            ``_TrunkLayers``          trunk=True: blocks that ONE C call runs (``_fuse_trunks``)
+``Localizer``             ``_FusedLocalizer``       trunk and decode: a C trunk and a fusable head (``_decode_fusable``)
+========================  ========================  ====================================================================
+
+Running :func:`fuse_runtime` again re-applies the table (idempotent: a fused class counts as its original); with
+``decode=False`` a ``_FusedLocalizer`` goes back to ``Localizer``, the only swap back. What the fused forms do:
 
 - the real-valued chain after a kernel linear, ``RPReLU(norm(linear(x)) + residual)`` (Q / K / V and the context
   of binary attention, the output projection, both MLP layers), and BHViT's MSGDC ``sum_d RPReLU(conv_d(b))`` run
@@ -537,7 +560,7 @@ class _TrunkLayers(nn.ModuleList):
 
 def _swap_in(blocks: nn.ModuleList, owner: nn.Module, name: str, kind: str) -> None:
     mod = _KernelBlocks(list(blocks._modules.values()), kind)
-    blocks.__class__ = _TrunkLayers
+    _swap(blocks, nn.ModuleList)
     blocks.__dict__["_trunk"] = mod
     setattr(owner, name, mod)  # a submodule (cost and tap hooks see it); no parameters, no buffers
 
@@ -738,6 +761,30 @@ def _acts_ok(*acts: nn.Module) -> bool:
     return all(type(a) in (RPReLU, _FastRPReLU) for a in acts)
 
 
+#: The class swaps of :func:`fuse_runtime`, original -> fused (the table of the module docstring).
+FUSED_CLASSES: dict[type[nn.Module], type[nn.Module]] = {
+    BinarySelfAttention: _FusedSelfAttention,
+    BinaryActivation: _KernelThreshold,
+    BinaryProjection: _FusedProjection,
+    BinaryMLP: _FusedMLP,
+    MSGDCBlock: _FusedMSGDCBlock,
+    ShiftBranches: _DepthwiseShifts,
+    TimeEmbedding: _CachedTimeEmbedding,
+    RealPatchMerging: _TokenPatchMerging,
+    TokenNorm: _ChannelLastAffine,
+    RPReLU: _FastRPReLU,
+    nn.ModuleList: _TrunkLayers,
+    Localizer: _FusedLocalizer,
+}
+
+
+def _swap(m: nn.Module, original: type[nn.Module]) -> None:
+    """The one class swap: ``m`` (an ``original``) becomes its fused class of :data:`FUSED_CLASSES`."""
+    if not isinstance(m, original):
+        raise TypeError(f"fusion: expected a {original.__name__}, found {type(m).__name__}")
+    m.__class__ = FUSED_CLASSES[original]
+
+
 def fuse_runtime(model: nn.Module, trunk: bool = True, decode: bool = True) -> nn.Module:
     """Applies the runtime fusions of the module docstring to ``model`` in place and returns it. Idempotent.
 
@@ -758,34 +805,34 @@ def fuse_runtime(model: nn.Module, trunk: bool = True, decode: bool = True) -> n
             and _acts_ok(m.act_q, m.act_k, m.act_v, m.act_c)
         ):
             for nm in ("bin_q", "bin_k", "bin_v"):
-                getattr(m, nm).__class__ = _KernelThreshold
+                _swap(getattr(m, nm), BinaryActivation)
             m.av_matmul.levels_input = True
-            m.__class__ = _FusedSelfAttention
+            _swap(m, BinarySelfAttention)
         elif type(m) is BinaryProjection and _is_folded_bn(m.norm) and _acts_ok(m.act):
-            m.__class__ = _FusedProjection
+            _swap(m, BinaryProjection)
         elif type(m) is BinaryMLP and _is_folded_bn(m.norm1) and _is_folded_bn(m.norm2) and _acts_ok(m.act1, m.act2):
             m._mean_weights = torch.full((m.ratio,), 1.0 / m.ratio)
-            m.__class__ = _FusedMLP
+            _swap(m, BinaryMLP)
         elif type(m) is MSGDCBlock and _msgdc_fusable(m):
             for d, conv in zip(m.mixer.dilations, m.mixer.convs, strict=True):
                 conv.known_border = (int(d), 0)
-            m.__class__ = _FusedMSGDCBlock
+            _swap(m, MSGDCBlock)
     for m in list(model.modules()):
         if type(m) is ShiftBranches and m.kernels and max((k - 1) // 2 for k in m.kernels) <= m.hw[1]:
-            m.__class__ = _DepthwiseShifts
+            _swap(m, ShiftBranches)
             m.build()
         elif type(m) in (TimeEmbedding, _CachedTimeEmbedding):
-            m.__class__ = _CachedTimeEmbedding
+            _swap(m, TimeEmbedding)
             m.__dict__["_cache"] = {}
         elif type(m) in (RealPatchMerging, _TokenPatchMerging) and _merging_fusable(m):
-            m.__class__ = _TokenPatchMerging
+            _swap(m, RealPatchMerging)
             with torch.no_grad():  # (C_out, C, 2, 2) -> rows (i, j, c): the patch matrix's column order
                 m._wm = m.conv.weight.detach().float().permute(2, 3, 1, 0).reshape(-1, m.conv.out_channels).clone()
         elif type(m) is TokenNorm and _is_folded_bn(m):
-            m.__class__ = _ChannelLastAffine
+            _swap(m, TokenNorm)
             m._arrays = (m.norm.scale.numpy(), m.norm.shift.numpy())  # NumPy views (shared memory) for the C pass
         elif type(m) is RPReLU:
-            m.__class__ = _FastRPReLU
+            _swap(m, RPReLU)
             m._views = (m.gamma.view(1, -1, 1, 1), m.zeta.view(1, -1, 1, 1))
             # float32 NumPy views of the parameters (shared memory: a later in-place load is seen) for the C pass
             m._arrays = tuple(p.detach().numpy() for p in (m.gamma, m.slope, m.zeta))
@@ -793,7 +840,7 @@ def fuse_runtime(model: nn.Module, trunk: bool = True, decode: bool = True) -> n
         _fuse_trunks(model)
     for m in list(model.modules()):
         if trunk and decode and _decode_fusable(m):
-            m.__class__ = _FusedLocalizer
+            _swap(m, Localizer)
             m.kernel_decode = _KernelDecode(m)  # a submodule (cost and tap hooks see it); no parameters
         elif type(m) is _FusedLocalizer:  # decode=False (or no fusable trunk any more): the per-step runtime
             del m.kernel_decode
