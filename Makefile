@@ -1,5 +1,6 @@
 # BiLoc-ROS developer entry points.
-#   make test         - create .venv (Python 3.11, pinned deps), build the C extensions, run pytest
+#   make test         - create .venv (Python 3.11, pinned deps), build the C extensions, run pytest (all tests)
+#   make test-fast    - the same without the tests marked slow (the models' overfit runs: minutes each)
 #   make lint         - ruff
 #   make cross-tools  - Debian's aarch64 cross compiler and qemu-user for the kernels' aarch64 C tests (root; CI)
 #   make ctest[-aarch64] - the kernels' own C test program (native / aarch64 under qemu-user)
@@ -10,7 +11,7 @@ STAMP := $(VENV)/.biloc-installed
 NATIVE := $(VENV)/.biloc-native
 NATIVE_SRC := biloc_core/_projection.c biloc_core/binary/_attnquant.c $(wildcard biloc_core/kernels/*.c biloc_core/kernels/csrc/*.c biloc_core/kernels/csrc/*.h)
 
-.PHONY: venv test lint clean ctest ctest-aarch64 cross-tools
+.PHONY: venv test test-fast lint clean ctest ctest-aarch64 cross-tools
 
 venv: $(NATIVE)
 
@@ -26,8 +27,12 @@ $(NATIVE): $(STAMP) $(NATIVE_SRC)
 	$(PY) setup.py -q build_ext --inplace
 	touch $(NATIVE)
 
+# the whole suite (CI's command); test-fast: the local loop, without the tests marked slow (the models' overfit runs)
 test: $(NATIVE)
 	$(PY) -m pytest -q
+
+test-fast: $(NATIVE)
+	$(PY) -m pytest -q -m "not slow"
 
 # C tests of the kernel core (native paths; aarch64 cross-build under qemu-user)
 ctest:

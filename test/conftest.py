@@ -33,19 +33,39 @@ def float64_default():
     torch.set_default_dtype(old)
 
 
-def _shared() -> Path:
-    env = os.environ.get("BILOC_SHARED")
-    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared", REPO / "shared"]:
-        if (cand / "data" / "real").is_dir():
-            return cand
-    raise RuntimeError("shared/data/real not found beside the repository (set BILOC_SHARED)")
-
-
-SHARED = _shared()
+_CANDIDATES = ([Path(os.environ["BILOC_SHARED"])] if os.environ.get("BILOC_SHARED") else []) + [
+    REPO.parent / "shared",
+    REPO / "shared",
+]
+#: the project's shared folder (real bags): $BILOC_SHARED, else ../shared beside the clone, else ./shared; where none
+#: holds data/real (a bare clone) the paths below still exist as names, and the tests marked ``real_bags`` say so
+SHARED = next((c for c in _CANDIDATES if (c / "data" / "real").is_dir()), _CANDIDATES[0])
 REAL = SHARED / "data" / "real"
 VLP32C = REAL / "vlp32c_garage"
 OUSTER = {name: REAL / "ouster_os1_32" / name for name in ("os1_32_g", "os2_32_u0", "os0_32_u1")}
 REAL_BAGS = [VLP32C, *OUSTER.values()]
+
+
+def missing_real_bags() -> list[Path]:
+    """The real bags (directories) that are not there."""
+    return [b for b in REAL_BAGS if not b.is_dir()]
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """A test marked ``real_bags`` without the bags: skipped with what is missing and where it was looked for;
+    under CI ($CI set) a failure, so CI never passes without them."""
+    if item.get_closest_marker("real_bags") is None:
+        return
+    missing = missing_real_bags()
+    if missing:
+        looked = ", ".join(str(c / "data" / "real") for c in _CANDIDATES)
+        msg = (
+            f"needs the real bags of shared/data/real: missing {[str(m.relative_to(REAL)) for m in missing]} "
+            f"(looked in {looked}; set BILOC_SHARED to the folder that holds data/real)"
+        )
+        if os.environ.get("CI"):
+            pytest.fail(msg)
+        pytest.skip(msg)
 
 
 @pytest.fixture(scope="session")

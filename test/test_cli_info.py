@@ -18,6 +18,7 @@ def info_json(capsys: pytest.CaptureFixture[str], *args: str) -> dict:
     return json.loads(capsys.readouterr().out)
 
 
+@pytest.mark.real_bags
 def test_info_on_the_real_velodyne_bag(capsys: pytest.CaptureFixture[str]) -> None:
     r = info_json(capsys, str(VLP32C))
     assert r["topics"] == [{"name": "/velodyne_points", "type": "sensor_msgs/msg/PointCloud2", "count": 5}]
@@ -33,6 +34,7 @@ def test_info_on_the_real_velodyne_bag(capsys: pytest.CaptureFixture[str]) -> No
     assert r["duration_s"] == pytest.approx(0.376987098)
 
 
+@pytest.mark.real_bags
 @pytest.mark.parametrize(
     "name,valid,nonfinite", [("os1_32_g", 27310, 5458), ("os2_32_u0", 28541, 4227), ("os0_32_u1", 21631, 11137)]
 )

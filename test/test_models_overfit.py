@@ -21,7 +21,7 @@ binary decoders at 3,000 steps: reactnet-t 0.29 m (703 s), binaryvit-t 0.23 m (7
 (471 s). At 600 steps they plateaued at 1.0-1.8 m (bhvit-t 0.85 m at 1,200,
 0.53 m at 2,400), and the plateau value moves by tenths of a metre with any numerical change (the binary chain is
 chaotic), so the binary budget is what the issue's 0.5 m needs: every preset is asserted below 0.5 m (``BOUND_M``).
-The file costs ~20-35 min of the CI run.
+The file costs ~20-35 min of the CI run: it is marked ``slow`` (``make test`` runs it, ``make test-fast`` does not).
 
 How the recipe was found (decoder alone on fixed features of a fresh encoder, same data and score):
 - raw teacher features vary little between frames (per-channel std across frames 0.10): diffloc-t 37.9 m after
@@ -52,6 +52,8 @@ from biloc_core.diffusion import ddim_timesteps
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.poses import PoseStats
 from biloc_core.models.registry import CPU_PRESETS, build_model
+
+pytestmark = pytest.mark.slow
 
 N_FRAMES = 64
 

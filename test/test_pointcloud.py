@@ -168,6 +168,7 @@ def test_malformed_clouds_raise_typed_errors() -> None:
         decode_pointcloud2(fields, data, point_step=step, row_step=4, height=1, width=1)
 
 
+@pytest.mark.real_bags
 def test_real_velodyne_and_ouster_bags_decode_as_their_readmes_state() -> None:
     with open_bag(VLP32C) as r:
         clouds = list(iter_clouds(r, "/velodyne_points"))

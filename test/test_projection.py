@@ -97,6 +97,7 @@ def test_hdl32e_table_is_the_published_one() -> None:
     assert get_sensor("hdl32e").fov_deg() == pytest.approx((11.34, -31.34), abs=1e-9)
 
 
+@pytest.mark.real_bags
 @pytest.mark.parametrize("bag", REAL_BAGS, ids=lambda p: p.name)
 def test_presets_match_elevations_measured_on_the_real_bags(bag) -> None:
     with open_bag(bag) as r:
@@ -107,11 +108,13 @@ def test_presets_match_elevations_measured_on_the_real_bags(bag) -> None:
     np.testing.assert_allclose([measured[i] for i in range(32)], preset.ring_elevations_deg, atol=0.002)
 
 
+@pytest.mark.real_bags
 @pytest.mark.parametrize("bag", REAL_BAGS, ids=lambda p: p.name)
 def test_ring_mode_on_real_bags_one_ring_per_row_monotonic_in_elevation(bag) -> None:
     cfg = ProjectionConfig.for_sensor(SENSOR_OF[bag])
     with open_bag(bag) as r:
         clouds = [c for _, _, c in iter_clouds(r, default_cloud_topic(r))]
+    assert clouds, f"{bag} holds no clouds"
     for cloud in clouds:
         ri = project_cloud(cloud, cfg, normalise=False)
         rows = {}

@@ -106,6 +106,7 @@ def test_splits_name_existing_bags(tiny):
 
 def test_bag_topics_types_and_counts(tiny):
     out, summary = tiny
+    assert summary.drives
     for d in summary.drives:
         with open_bag(out / d.name) as reader:
             info = {t.name: t for t in topics(reader)}
