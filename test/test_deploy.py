@@ -59,9 +59,7 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / a.norm().clamp_min(1e-12))
 
 
-def _rounding_bound(
-    run: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, floor: float, limit: float = 1e-2
-) -> float:
+def _rounding_bound(run: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, floor: float) -> float:
     """Tolerance for ``run(x)`` against another runtime: ``floor``, or twice the largest relative change of the
     training model's own ``run`` under relative perturbations of its input of 1e-6 (float32 rounding) if larger.
 
@@ -69,12 +67,12 @@ def _rounding_bound(
     threshold, the decision flips, and the training model then differs from ITSELF by that much (on a Zen 4, a
     1e-7 perturbation moves a briefly trained biloc-t's 3-step decode by 5e-3), so no runtime can be closer.
     A wrong step (schedule, clamp, a misplaced scale) still moves the output by far more. The sensitivity itself
-    must stay small (<= ``limit``), or the comparison would say nothing."""
+    must stay small (<= 1e-2), or the comparison would say nothing."""
     gen = torch.Generator().manual_seed(123)
     with torch.inference_mode():
         ref = run(x)
         sens = max(_rel(ref, run(x * (1 + 1e-6 * torch.randn(x.shape, generator=gen)))) for _ in range(4))
-    assert sens <= limit, f"the decode is too sensitive to rounding ({sens:.1e}) for a comparison to mean anything"
+    assert sens <= 1e-2, f"the decode is too sensitive to rounding ({sens:.1e}) for a comparison to mean anything"
     return max(floor, 2 * sens)
 
 

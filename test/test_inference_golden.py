@@ -9,8 +9,10 @@ that window's decode moves visibly: the binary network is not continuous in its 
 against the file's Intel Xeon (avx2): features 1.8e-7; decodes median 1e-8, one of 32 windows off by 0.014 (K = 1) /
 0.11 (K = 8, normalised units). So on another CPU: features within FEATURE_BOUND, and at most FLIP_SHARE of the
 hypotheses beyond ROW_BOUND, none beyond FLIP_BOUND.
-The file's old ``evaluate_model`` predictions are not compared: the seam changed their noise on purpose (x_T per
-window keyed by its stamp, issue 17), which test_inference's online-equals-offline test pins instead.
+The file's old ``evaluate_model`` predictions (poses, de-normalised) are compared with the golden features decoded
+from the old noise (one generator seeded once for the drive), under the same bounds; today's ``evaluate_model`` draws
+other noise on purpose (x_T per window keyed by its stamp, issue 17), which test_inference's online-equals-offline
+test pins instead.
 """
 
 from __future__ import annotations
@@ -87,3 +89,24 @@ def test_fixed_noise_decodes_are_the_golden_ones(golden_run, k):
         assert np.median(d) < 1e-6, f"K={k}: median hypothesis difference {np.median(d):.2e} {where}"
         assert (d > ROW_BOUND).mean() <= FLIP_SHARE, f"K={k}: {(d > ROW_BOUND).sum()} of {d.size} moved {where}"
         assert d.max() <= FLIP_BOUND, f"K={k}: a hypothesis moved by {d.max():.3f} {where}"
+
+
+@pytest.mark.parametrize("k", [1, 8])
+def test_the_golden_predictions_are_the_golden_features_decoded_from_the_old_noise(golden_run, k):
+    g, _, _, same = golden_run
+    model, info = load_localizer(MODEL)
+    assert info.pose_frame == "base_link"  # the frame the old evaluate_model scored: no conversion
+    n = g["windows"].shape[0]
+    old_noise = torch.randn(n * k, 3, 6, generator=torch.Generator().manual_seed(0)).reshape(n, k, 3, 6)
+    with torch.inference_mode():
+        feats = torch.from_numpy(g["features"])[torch.from_numpy(g["windows"])]
+        t, q = model.denormalize_poses(model.decode(feats, k=k, x_init=old_noise))
+    np.testing.assert_array_equal(g[f"eval_k{k}_stamp_ns"], g["stamps_ns"][g["windows"][:, -1]])
+    got = np.concatenate([np.asarray(t), np.asarray(q)], -1)  # (32, K, 7) metres and unit quaternions
+    want = np.concatenate([g[f"eval_k{k}_t_hyp"], g[f"eval_k{k}_q_hyp"]], -1)
+    if same:
+        assert np.array_equal(got, want)
+    else:  # a sign flip that moves a normalised hypothesis by FLIP_BOUND moves its pose by metres: count them
+        d = np.abs(got - want).max(-1)
+        assert np.median(d) < 1e-4, f"K={k}: median pose difference {np.median(d):.2e}"
+        assert (d > 1e-3).mean() <= FLIP_SHARE, f"K={k}: {(d > 1e-3).sum()} of {d.size} poses moved"
