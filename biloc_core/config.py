@@ -114,7 +114,7 @@ def deep_merge(base: dict, over: dict) -> dict:
 
 
 #: ``train.loss_weighting`` values: DiffLoc's uniform weight, or the x0-space floor
-#: (:func:`biloc_core.train.timestep_weights`).
+#: (:func:`biloc_core.train_step.timestep_weights`).
 LOSS_WEIGHTINGS = ("uniform", "x0_floor")
 
 
@@ -134,7 +134,7 @@ class TrainSection:
             test/test_models_overfit.py); 0 = DiffLoc's loss (default).
         loss_weighting: "uniform" (DiffLoc) or "x0_floor": each sample's L1 terms weighted by
             max(1, sqrt((1 - a_t) / a_t)), its x0-space error where the noise exceeds the signal (see
-            ``biloc_core.train.timestep_weights``).
+            ``biloc_core.train_step.timestep_weights``).
         noise_samples: S >= 1 (t, noise) draws per window per step, all on the same encoder pass (the decoder is
             a small part of a step's cost, so S > 1 gives it S times the signal per step; DiffLoc: 1).
         feature_standardisation: at the start of every epoch, set the decoder's feature standardisation to the

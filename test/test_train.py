@@ -17,14 +17,8 @@ from biloc_core.config import RunConfig
 from biloc_core.errors import ConfigError
 from biloc_core.models.registry import build_model
 from biloc_core.objectives import AuxiliaryObjective
-from biloc_core.train import (
-    TrainModule,
-    localization_loss,
-    model_config_from,
-    timestep_weights,
-    train,
-    window_noise,
-)
+from biloc_core.train import model_config_from, train
+from biloc_core.train_step import TrainModule, localization_loss, timestep_weights, window_noise
 
 from synthetic_drives import tiny_recipe, write_drive
 

@@ -3,13 +3,13 @@
 Usage: ``python -m biloc_core.benchmarks.train [--presets diffloc-t bhvit-t ...] [--batch 8] [--repeats 2]
 [--threads 1] [--json OUT]``.
 
-One timed step = what :func:`biloc_core.train.train` does per step: encode the distinct frames of a batch of
-windows once (3 frames per window; random windows of a large drive share almost no frames, so U = 3 B), gather
-the window features, DiffLoc's loss (+ the auxiliary objective against random 384-d teacher tokens with
-``--aux``), backward, gradient clipping, AdamW. ``--compare-quantizers`` alternates steps with the attention
-quantizers' torch forms and their C loops (``biloc_core/binary/_attnquant.c``) in one process. Inputs are random
-5 x 32 x 512 images (the cost does not depend on the values). The first step (allocation, oneDNN primitive
-creation) is not timed.
+One timed step = what :func:`biloc_core.train.train` does per step (its :class:`~biloc_core.train_step.TrainModule`):
+encode the distinct frames of a batch of windows once (3 frames per window; random windows of a large drive share
+almost no frames, so U = 3 B), gather the window features, DiffLoc's loss (+ the auxiliary objective against random
+384-d teacher tokens with ``--aux``), backward, gradient clipping, AdamW. ``--compare-quantizers`` alternates steps
+with the attention quantizers' torch forms and their C loops (``biloc_core/binary/_attnquant.c``) in one process.
+Inputs are random 5 x 32 x 512 images (the cost does not depend on the values). The first step (allocation, oneDNN
+primitive creation) is not timed.
 """
 
 from __future__ import annotations
@@ -23,19 +23,21 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from biloc_core.binary import quantizers
+from biloc_core.config import deep_merge
+from biloc_core.models.registry import ModelConfig, build_model, get_config
+from biloc_core.objectives import AuxiliaryObjective
+from biloc_core.optim import build_adamw
+from biloc_core.train_step import TrainModule, window_noise
+
 
 def make_step(
     preset: str, batch: int, bf16: bool, aux: bool, seed: int = 0, backbone: dict | None = None
 ) -> Callable[[], None]:
     """A closure running one training step of ``preset`` on fixed random inputs (see the module docstring)."""
-    from biloc_core.models.registry import ModelConfig, build_model, get_config
-    from biloc_core.objectives import AuxiliaryObjective
-    from biloc_core.optim import build_adamw
-    from biloc_core.train import TrainModule, _deep_merge, window_noise
-
     torch.manual_seed(seed)
     model = build_model(
-        ModelConfig.from_dict(_deep_merge(get_config(preset).to_dict(), {"backbone": {"kwargs": backbone or {}}}))
+        ModelConfig.from_dict(deep_merge(get_config(preset).to_dict(), {"backbone": {"kwargs": backbone or {}}}))
     )
     h, w = model_hw(preset)
     objective = AuxiliaryObjective(model.feature_dim, 384) if aux else None
@@ -81,8 +83,6 @@ def time_steps(
 
 def compare_quantizer_paths(preset: str, batch: int, repeats: int) -> tuple[float, float]:
     """Median s/step with the attention quantizers' torch forms and with their C loops, alternated in one process."""
-    from biloc_core.binary import quantizers
-
     native = quantizers._attnquant
     if native is None:
         raise RuntimeError("biloc_core.binary._attnquant is not built: nothing to compare")
@@ -102,8 +102,6 @@ def compare_quantizer_paths(preset: str, batch: int, repeats: int) -> tuple[floa
 
 
 def model_hw(preset: str) -> tuple[int, int]:
-    from biloc_core.models.registry import get_config
-
     return tuple(get_config(preset).image_hw)  # type: ignore[return-value]
 
 

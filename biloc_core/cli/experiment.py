@@ -172,7 +172,7 @@ def _results(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from biloc_core.results import METHOD_PRESETS, build_results, cost_rows
-    from biloc_core.train import git_description
+    from biloc_core.run_folder import git_description
 
     exp = Path(args.out)
     md = Path(args.markdown) if args.markdown else exp / "RESULTS.md"
