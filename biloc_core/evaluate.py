@@ -36,14 +36,16 @@ from biloc_core.devices import resolve_device
 from biloc_core.diffusion import x0_bounds
 from biloc_core.errors import ConfigError
 from biloc_core.geometry import (
+    compose,
     euler_from_quat,
+    invert,
     pose_errors,
     quat_mean,
     rotation_error_deg,
     translation_error_m,
 )
-from biloc_core.inference import decode_windows, encode_frames, load_localizer
-from biloc_core.retrieval import ScanContextConfig, ScanContextIndex
+from biloc_core.inference import decode_windows, encode_frames, hypothesis_stats, load_localizer, pose_error_vector
+from biloc_core.retrieval import ScanContextConfig, ScanContextIndex, points_from_range_image, scan_context
 
 #: chi-square CDF at 1 and 4 (1- and 2-sigma) for 3 and 2 degrees of freedom
 CHI2_3DOF = (0.198748, 0.738536)
@@ -244,8 +246,6 @@ def calibration(t_hyp: np.ndarray, q_hyp: np.ndarray, t_gt: np.ndarray, q_gt: np
     sample covariance plus its floor, rotations about the map's fixed axes), the error that of
     :func:`biloc_core.inference.pose_error_vector`.
     """
-    from biloc_core.inference.hypotheses import hypothesis_stats, pose_error_vector
-
     t_hyp = np.asarray(t_hyp, np.float64)
     k = t_hyp.shape[1]
     if k < 2:
@@ -570,8 +570,6 @@ def evaluate_model(
 
 
 def _sc_of(image_mask: tuple[np.ndarray, np.ndarray], proj: object, cfg: object) -> np.ndarray:
-    from biloc_core.retrieval import points_from_range_image, scan_context
-
     img, mask = image_mask
     return scan_context(points_from_range_image(img, mask, proj.mean, proj.std), cfg)  # type: ignore[attr-defined]
 
@@ -581,8 +579,6 @@ def _convert_frame(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Re-express predicted poses of frame A as poses of frame B using the known rigid offset A -> B of each frame
     (T_B = T_A * (T_A_gt^-1 T_B_gt)); (N, K, 3/4) predictions, (N, 3/4) ground truths of A and B."""
-    from biloc_core.geometry import compose, invert
-
     ti, qi = invert(t_from, q_from)
     t_off, q_off = compose(ti, qi, t_to, q_to)  # (N, 3), (N, 4): pose of B in A
     kk = t_hyp.shape[1]

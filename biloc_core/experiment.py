@@ -33,7 +33,12 @@ from typing import Any
 
 import yaml
 
+from biloc_core.config import load_config
 from biloc_core.errors import ConfigError, ExperimentError
+from biloc_core.evaluate import evaluate_model
+from biloc_core.sim.generate import generate
+from biloc_core.sim.presets import get_sim_preset
+from biloc_core.train import train
 
 STEP_KINDS = ("data", "train", "evaluate", "pilot")
 PILOT_RATIO = 1.3
@@ -470,13 +475,7 @@ class Backend:
 
 
 def default_backend() -> Backend:
-    from biloc_core.evaluate import evaluate_model
-    from biloc_core.sim.generate import generate
-    from biloc_core.train import train
-
     def simulate(preset: str, out: Path) -> None:
-        from biloc_core.sim.presets import get_sim_preset
-
         generate(get_sim_preset(preset), out, world_seed=0, drive_seed=0)
 
     return Backend(simulate=simulate, train=train, evaluate=evaluate_model)
@@ -500,8 +499,6 @@ def read_splits(data_dir: Path) -> dict[str, list[str]]:
 
 def run_config(plan: Plan, step: Step, recipe: str | os.PathLike) -> Any:
     """The recipe of a training step: ``recipe`` + the sim-town bags, shared cache, the step's overrides."""
-    from biloc_core.config import load_config
-
     sp = read_splits(plan.data_dir)
     base = [
         f"name={step.run}",

@@ -20,7 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from biloc_core.complexity import TABLE1, measure_preset
+from biloc_core.config import AuxSection
 from biloc_core.errors import ExperimentError
+from biloc_core.evaluate import Predictions
+from biloc_core.geometry import pose_errors
 
 METHOD_LABELS: dict[str, str] = {
     "teacher": "DiffLoc (real-valued)",
@@ -72,15 +76,13 @@ class SeqStats:
 
 def _frame_errors(pred: object, which: str) -> tuple[np.ndarray, np.ndarray] | None:
     """Per-frame (position (N,) m, orientation (N,) deg) errors of ``which`` poses; None where not stored."""
-    from biloc_core.geometry import pose_errors as errors
-
     if which == "model":
         t_hat, q_hat = pred.t_pred, pred.q_pred
     else:
         if f"t_{which}" not in pred.extra:
             return None
         t_hat, q_hat = pred.extra[f"t_{which}"], pred.extra[f"q_{which}"]
-    return errors(t_hat, q_hat, pred.t_gt, pred.q_gt)
+    return pose_errors(t_hat, q_hat, pred.t_gt, pred.q_gt)
 
 
 def sequence_stats(pred: object, which: str = "model") -> SeqStats | None:
@@ -125,8 +127,6 @@ def errors_by_passes(preds: dict[str, object], which: str = "model") -> dict[str
 
 def load_run(eval_dir: Path) -> dict[str, object]:
     """{sequence name: Predictions} of one evaluation directory (sorted by name)."""
-    from biloc_core.evaluate import Predictions
-
     pdir = eval_dir / "predictions"
     files = sorted(pdir.glob("*.npz")) if pdir.is_dir() else []
     return {p.name: p for p in (Predictions.load_npz(f) for f in files)}
@@ -189,15 +189,11 @@ def markdown_accuracy(tab: dict, sequences: list[str], digits: int = 2, average:
 
 def cost_rows(presets: Sequence[str]) -> dict[str, dict]:
     """Table 1 quantities of model presets (biloc_core.complexity, paper basis: 3 frames + 10 DDIM steps, K = 1)."""
-    from biloc_core.complexity import measure_preset
-
     return {p: measure_preset(p).to_dict() for p in presets}
 
 
 def markdown_costs(costs: dict[str, dict]) -> str:
     """Cost rows + the paper's Table 1 (params M, OPs G) of the paper-scale preset the CPU preset is scaled from."""
-    from biloc_core.complexity import TABLE1
-
     lines = [
         "| Preset | Params (M) | OPs (G) | Memory (MB) | OPs per scan (G) | paper Table 1: Params (M) / OPs (G) |",
         "|---|---|---|---|---|---|",
@@ -509,8 +505,6 @@ def plot_ablation(rows: Sequence[dict], png: str | os.PathLike, baseline_t_m: fl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from biloc_core.config import AuxSection
-
     fig, axes = plt.subplots(1, 2, figsize=(8, 3.5), sharey=True)
     for ax, (swept, fixed, fixed_value) in zip(
         axes, (("lambda1", "lambda2", AuxSection.lambda2), ("lambda2", "lambda1", AuxSection.lambda1)), strict=True
@@ -551,7 +545,6 @@ def _run_values(exp: Path, run: str, overrides: Sequence[str], defaults: dict[st
 
 def _lambdas(exp: Path, run: str, overrides: Sequence[str]) -> tuple[float, float]:
     """aux.lambda1 / aux.lambda2 of a run (``_run_values``; schema defaults where neither source has them)."""
-    from biloc_core.config import AuxSection
 
     v = _run_values(exp, run, overrides, {"aux.lambda1": AuxSection.lambda1, "aux.lambda2": AuxSection.lambda2})
     return float(v["aux.lambda1"]), float(v["aux.lambda2"])
