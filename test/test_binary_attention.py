@@ -16,6 +16,7 @@ from biloc_core.binary.attention import (
     BinaryTransformerEncoderLayer,
 )
 from biloc_core.binary.layers import BinaryMatmul, Matmul
+from biloc_core.binary.options import BinaryOptions
 from biloc_core.errors import ConfigError
 
 pytestmark = pytest.mark.usefixtures("one_thread", "float64_default")
@@ -38,7 +39,7 @@ def test_self_attention_matches_numpy_reference():
     rng = np.random.default_rng(0)
     d, h, n = 8, 2, 5
     att = BinarySelfAttention(
-        d, h, attn_quant="1bit", weight_mode="centred", input_binarizer="rsign", qkv_binarizer="rsign", norm="bn"
+        d, h, BinaryOptions(attn_quant="1bit", weight_mode="centred", input_binarizer="rsign", qkv_binarizer="rsign")
     ).eval()
     with torch.no_grad():
         att.attn_quantizer.alpha.fill_(0.2)
@@ -70,7 +71,7 @@ def test_self_attention_matches_numpy_reference():
 
 @pytest.mark.parametrize("quant, levels", [("1bit", 1), ("2bit", 3), ("none", None)])
 def test_binary_products_see_binary_operands(quant, levels):
-    att = BinarySelfAttention(16, 4, attn_quant=quant).train()
+    att = BinarySelfAttention(16, 4, BinaryOptions(attn_quant=quant)).train()
     seen: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     att.qk_matmul.register_forward_hook(lambda m, i, o: seen.__setitem__("qk", i))
     att.av_matmul.register_forward_hook(lambda m, i, o: seen.__setitem__("av", i))
@@ -121,7 +122,7 @@ def test_binary_mlp_shortcuts():
 @pytest.mark.parametrize("norm", ["bn", "ln"])
 def test_encoder_layer_on_three_tokens(quant, norm):
     torch.manual_seed(0)
-    layer = BinaryTransformerEncoderLayer(32, 4, 64, norm=norm, attn_quant=quant)
+    layer = BinaryTransformerEncoderLayer(32, 4, 64, BinaryOptions(norm=norm, attn_quant=quant))
     x = torch.randn(6, 3, 32)
     y = layer(x)
     assert y.shape == (6, 3, 32) and torch.isfinite(y).all()

@@ -23,6 +23,7 @@ from biloc_core.binary.layers import (
     grid_to_tokens,
     tokens_to_grid,
 )
+from biloc_core.binary.options import BinaryOptions
 from biloc_core.complexity import count_macs
 from biloc_core.errors import ConfigError
 from biloc_core.optim import build_adamw
@@ -70,7 +71,7 @@ def test_binary_linear_forward_with_each_input_binarizer():
     rng = np.random.default_rng(0)
     x_np = rng.normal(0, 1, (3, 4, 6))
     for kind in ("eq1", "rsign"):
-        lin = BinaryLinear(6, 5, bias=True, weight_mode="ste", input_binarizer=kind)
+        lin = BinaryLinear(6, 5, bias=True, options=BinaryOptions(weight_mode="ste", input_binarizer=kind))
         assert lin.binary is True and isinstance(lin, nn.Linear)
         with torch.no_grad():
             lin.binarize_input.beta.copy_(torch.tensor(rng.normal(0, 0.3, 6)))
@@ -79,17 +80,17 @@ def test_binary_linear_forward_with_each_input_binarizer():
         ref = np_sign(x_np - beta) @ np_binary_weight(lin.weight.detach().numpy()).T + lin.bias.detach().numpy()
         np.testing.assert_allclose(lin(torch.tensor(x_np)).detach().numpy(), ref, atol=1e-12)
     # "none": the input is taken as already binary and used as is
-    lin = BinaryLinear(6, 5, input_binarizer="none")
+    lin = BinaryLinear(6, 5, options=BinaryOptions(input_binarizer="none"))
     xb = np_sign(x_np)
     ref = xb @ np_binary_weight(lin.weight.detach().numpy()).T
     np.testing.assert_allclose(lin(torch.tensor(xb)).detach().numpy(), ref, atol=1e-12)
     with pytest.raises(ConfigError, match="weight mode must be one of"):
-        BinaryLinear(6, 5, weight_mode="dorefa")
+        BinaryLinear(6, 5, options=BinaryOptions(weight_mode="dorefa"))
 
 
 def test_binary_linear_gradients_eq2():
     rng = np.random.default_rng(1)
-    lin = BinaryLinear(6, 4, weight_mode="eq2", input_binarizer="eq1")
+    lin = BinaryLinear(6, 4, options=BinaryOptions(weight_mode="eq2", input_binarizer="eq1"))
     with torch.no_grad():
         lin.weight.mul_(4.0)  # push some weights outside [-1, 1]
     w_np = lin.weight.detach().numpy().copy()
@@ -119,8 +120,7 @@ def test_binary_conv2d_matches_reference(groups, dilation, padding, stride):
         dilation=dilation,
         groups=groups,
         bias=True,
-        weight_mode="centred",
-        input_binarizer="rsign",
+        options=BinaryOptions(weight_mode="centred", input_binarizer="rsign"),
     )
     assert conv.binary is True and isinstance(conv, nn.Conv2d)
     with torch.no_grad():
@@ -139,7 +139,8 @@ def test_real_mode_layers_are_plain_real_layers():
     with the real gradients; it is no binary site (cost counters, AdamW's binary group, binary attention)."""
     torch.manual_seed(3)
     x = torch.randn(4, 6, requires_grad=True)
-    lin = BinaryLinear(6, 5, bias=True, weight_mode="real", input_binarizer="real")
+    real = BinaryOptions(weight_mode="real", input_binarizer="real", qkv_binarizer="real", attn_quant="none")
+    lin = BinaryLinear(6, 5, bias=True, options=real)
     ref = nn.Linear(6, 5)
     ref.load_state_dict(lin.state_dict())
     xr = x.detach().clone().requires_grad_(True)
@@ -148,25 +149,25 @@ def test_real_mode_layers_are_plain_real_layers():
     torch.testing.assert_close(lin(x), ref(xr), rtol=0, atol=0)
     torch.testing.assert_close(lin.weight.grad, ref.weight.grad)
     torch.testing.assert_close(x.grad, xr.grad)
-    conv = BinaryConv2d(8, 8, 3, padding=1, groups=4, weight_mode="real", input_binarizer="real")
+    conv = BinaryConv2d(8, 8, 3, padding=1, groups=4, options=real)
     img = torch.randn(2, 8, 5, 7)
     torch.testing.assert_close(conv(img), F.conv2d(img, conv.weight, None, 1, 1, 1, 4), rtol=0, atol=0)
     assert lin.binary is False and conv.binary is False
     # a binary weight with real inputs (or the reverse) is not a binary product either
-    assert BinaryLinear(6, 5, weight_mode="real").binary is False
-    assert BinaryLinear(6, 5, input_binarizer="real").binary is False
+    assert BinaryLinear(6, 5, options=BinaryOptions(weight_mode="real")).binary is False
+    assert BinaryLinear(6, 5, options=BinaryOptions(input_binarizer="real")).binary is False
     groups = {
         g["name"]: g["params"] for g in build_adamw([nn.Sequential(lin, BinaryLinear(5, 3))], 1e-3, 0.01).param_groups
     }
     assert any(p is lin.weight for p in groups["decay"]) and not any(p is lin.weight for p in groups["binary"])
     # attention with real Q / K / V: both products real, however the probabilities are quantized
-    att = BinarySelfAttention(8, 2, attn_quant="none", weight_mode="real", input_binarizer="real", qkv_binarizer="real")
+    att = BinarySelfAttention(8, 2, real)
     assert type(att.qk_matmul) is Matmul and type(att.av_matmul) is Matmul
     with count_macs(att) as counted:
         att(torch.randn(2, 6, 8))
     assert sum(counted.binary.values()) == 0 and sum(counted.real.values()) > 0
     with pytest.raises(ConfigError, match="or be 'real'"):
-        BinarySelfAttention(8, 2, qkv_binarizer="none")
+        BinaryOptions(qkv_binarizer="none")
 
 
 def test_matmul_modules_and_macs():
@@ -215,7 +216,7 @@ def test_grid_tokens_round_trip():
 
 def test_binary_patch_merging_matches_reference():
     rng = np.random.default_rng(4)
-    merge = BinaryPatchMerging(4, 8, (4, 6), weight_mode="ste", input_binarizer="rsign").eval()
+    merge = BinaryPatchMerging(4, 8, (4, 6), BinaryOptions(weight_mode="ste", input_binarizer="rsign")).eval()
     x_np = rng.normal(0, 1, (2, 24, 4))
     out = merge(torch.tensor(x_np)).detach().numpy()
     assert out.shape == (2, 6, 8)

@@ -9,7 +9,7 @@ import torch
 
 from biloc_core.binary.layers import BinaryMatmul
 from biloc_core.errors import ConfigError
-from biloc_core.models.bhvit import MSGDC, MSMHA, BHViT, shift_channel_mix_w, shift_mean_w
+from biloc_core.models.bhvit import BHVIT_OPTIONS, MSGDC, MSMHA, BHViT, shift_channel_mix_w, shift_mean_w
 from biloc_core.models.binaryvit import BinaryViT, avg_pool_w_circular
 from biloc_core.models.reactnet_vit import ReActNetViT
 from biloc_core.models.students import STUDENT_KINDS, build_student_backbone
@@ -126,7 +126,7 @@ def test_msgdc_is_azimuth_equivariant():
 
 
 def test_msmha_window_split_merge_round_trip():
-    att = MSMHA(8, 2, (2, 8), (2, 4), "2bit", "centred", "rsign", "rsign", "bn", 0.0)
+    att = MSMHA(8, 2, (2, 8), (2, 4), BHVIT_OPTIONS, 0.0)
     g = torch.randn(3, 8, 2, 8)
     w = att._split(g)
     assert w.shape == (3 * 2, 8, 8)

@@ -24,8 +24,8 @@ from biloc_core.binary.layers import (
     grid_to_tokens,
     tokens_to_grid,
 )
+from biloc_core.binary.options import DEFAULT_OPTIONS, BinaryOptions
 from biloc_core.binary.quantizers import (
-    ATTENTION_QUANTIZERS,
     REAL,
     RPReLU,
     make_attention_quantizer,
@@ -54,8 +54,8 @@ class BinarySelfAttention(nn.Module):
 
     Args:
         dim: token width D; num_heads: heads (D divisible by it);
-        attn_quant: "none" | "1bit" | "2bit"; weight_mode, input_binarizer: of every BinaryLinear;
-        qkv_binarizer: "eq1" | "rsign" for Q, K, V ("real": kept real); norm: "bn" | "ln";
+        options: ``attn_quant`` ("none" | "1bit" | "2bit"), ``weight_mode`` and ``input_binarizer`` of every
+        BinaryLinear, ``qkv_binarizer`` ("eq1" | "rsign" for Q, K, V; "real": kept real), ``norm`` ("bn" | "ln");
         kv_reduction: (rh, rw) K/V average-pool reduction (needs ``hw`` at forward); attn_dropout: on P.
     """
 
@@ -63,31 +63,22 @@ class BinarySelfAttention(nn.Module):
         self,
         dim: int,
         num_heads: int,
-        attn_quant: str = "1bit",
-        weight_mode: str = "ste",
-        input_binarizer: str = "eq1",
-        qkv_binarizer: str = "eq1",
-        norm: str = "bn",
+        options: BinaryOptions = DEFAULT_OPTIONS,
         kv_reduction: tuple[int, int] = (1, 1),
         attn_dropout: float = 0.0,
     ):
         super().__init__()
         if dim % num_heads != 0:
             raise ConfigError(f"attention width {dim} must be divisible by the number of heads {num_heads}")
-        if attn_quant not in ATTENTION_QUANTIZERS:
-            raise ConfigError(f"attention quantizer must be one of {ATTENTION_QUANTIZERS}, found {attn_quant!r}")
-        if qkv_binarizer == "none":
-            raise ConfigError(
-                "qkv_binarizer must binarize ('eq1' or 'rsign') or be 'real'; Q, K and V are real before it"
-            )
+        norm, qkv_binarizer = options.norm, options.qkv_binarizer
         self.dim = dim
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
-        self.attn_quant = attn_quant
+        self.attn_quant = options.attn_quant
         self.kv_reduction = (int(kv_reduction[0]), int(kv_reduction[1]))
 
         def lin() -> BinaryLinear:
-            return BinaryLinear(dim, dim, weight_mode=weight_mode, input_binarizer=input_binarizer)
+            return BinaryLinear(dim, dim, options=options)
 
         self.query, self.key, self.value = lin(), lin(), lin()
         self.norm_q, self.norm_k, self.norm_v = TokenNorm(dim, norm), TokenNorm(dim, norm), TokenNorm(dim, norm)
@@ -101,7 +92,7 @@ class BinarySelfAttention(nn.Module):
         self.bin_v = make_input_binarizer(qkv_binarizer, dim, -1)
         binary_qkv = qkv_binarizer != REAL
         self.qk_matmul = BinaryMatmul(planes=1) if binary_qkv else Matmul()
-        self.attn_quantizer = make_attention_quantizer(attn_quant, num_heads)
+        self.attn_quantizer = make_attention_quantizer(options.attn_quant, num_heads)
         if self.attn_quantizer is None or not binary_qkv:
             self.av_matmul: Matmul = Matmul()
         else:
@@ -151,15 +142,13 @@ class BinaryProjection(nn.Module):
     def __init__(
         self,
         dim: int,
-        weight_mode: str = "ste",
-        input_binarizer: str = "eq1",
-        norm: str = "bn",
+        options: BinaryOptions = DEFAULT_OPTIONS,
         layerscale_init: float | None = 0.1,
         dropout: float = 0.0,
     ):
         super().__init__()
-        self.dense = BinaryLinear(dim, dim, weight_mode=weight_mode, input_binarizer=input_binarizer)
-        self.norm = TokenNorm(dim, norm)
+        self.dense = BinaryLinear(dim, dim, options=options)
+        self.norm = TokenNorm(dim, options.norm)
         self.act = RPReLU(dim)
         self.dropout = nn.Dropout(dropout)
         self.layerscale: nn.Module = LayerScale(dim, layerscale_init) if layerscale_init is not None else nn.Identity()
@@ -178,28 +167,14 @@ class BinaryMultiHeadAttention(nn.Module):
         self,
         dim: int,
         num_heads: int,
-        attn_quant: str = "1bit",
-        weight_mode: str = "ste",
-        input_binarizer: str = "eq1",
-        qkv_binarizer: str = "eq1",
-        norm: str = "bn",
+        options: BinaryOptions = DEFAULT_OPTIONS,
         kv_reduction: tuple[int, int] = (1, 1),
         layerscale_init: float | None = 0.1,
         dropout: float = 0.0,
     ):
         super().__init__()
-        self.attention = BinarySelfAttention(
-            dim,
-            num_heads,
-            attn_quant=attn_quant,
-            weight_mode=weight_mode,
-            input_binarizer=input_binarizer,
-            qkv_binarizer=qkv_binarizer,
-            norm=norm,
-            kv_reduction=kv_reduction,
-            attn_dropout=dropout,
-        )
-        self.output = BinaryProjection(dim, weight_mode, input_binarizer, norm, layerscale_init, dropout)
+        self.attention = BinarySelfAttention(dim, num_heads, options, kv_reduction=kv_reduction, attn_dropout=dropout)
+        self.output = BinaryProjection(dim, options, layerscale_init, dropout)
 
     def forward(self, x: torch.Tensor, hw: tuple[int, int] | None = None) -> torch.Tensor:
         return self.output(self.attention(x, hw))
@@ -214,16 +189,14 @@ class BinaryMLP(nn.Module):
         ``out = LayerScale(y)`` (skipped when ``layerscale_init`` is None).
     There is no GELU: RPReLU is the non-linearity. Shapes (B, N, D) -> (B, N, D).
 
-    Args: dim D; hidden: a multiple of D; weight_mode, input_binarizer, norm, layerscale_init, dropout.
+    Args: dim D; hidden: a multiple of D; options (weight_mode, input_binarizer, norm); layerscale_init; dropout.
     """
 
     def __init__(
         self,
         dim: int,
         hidden: int,
-        weight_mode: str = "ste",
-        input_binarizer: str = "eq1",
-        norm: str = "bn",
+        options: BinaryOptions = DEFAULT_OPTIONS,
         layerscale_init: float | None = 0.1,
         dropout: float = 0.0,
     ):
@@ -232,11 +205,11 @@ class BinaryMLP(nn.Module):
             raise ConfigError(f"binary MLP needs hidden a multiple of dim, found dim {dim}, hidden {hidden}")
         self.dim = dim
         self.ratio = hidden // dim
-        self.fc1 = BinaryLinear(dim, hidden, weight_mode=weight_mode, input_binarizer=input_binarizer)
-        self.norm1 = TokenNorm(hidden, norm)
+        self.fc1 = BinaryLinear(dim, hidden, options=options)
+        self.norm1 = TokenNorm(hidden, options.norm)
         self.act1 = RPReLU(hidden)
-        self.fc2 = BinaryLinear(hidden, dim, weight_mode=weight_mode, input_binarizer=input_binarizer)
-        self.norm2 = TokenNorm(dim, norm)
+        self.fc2 = BinaryLinear(hidden, dim, options=options)
+        self.norm2 = TokenNorm(dim, options.norm)
         self.act2 = RPReLU(dim)
         self.dropout = nn.Dropout(dropout)
         self.layerscale: nn.Module = LayerScale(dim, layerscale_init) if layerscale_init is not None else nn.Identity()
@@ -257,8 +230,7 @@ class BinaryTransformerEncoderLayer(nn.Module):
 
     Args:
         d_model: width; nhead: heads; dim_feedforward: MLP width (a multiple of d_model);
-        norm: "bn" | "ln" (for the pre-norms and the norms inside the binary blocks);
-        attn_quant: "none" | "1bit" | "2bit"; weight_mode; input_binarizer; qkv_binarizer;
+        options: the binary options (``norm`` also for the two pre-norms);
         layerscale_init: LayerScale init of both branches (None: no LayerScale); dropout.
     Shapes: (B, L, d_model) -> (B, L, d_model).
     """
@@ -268,29 +240,15 @@ class BinaryTransformerEncoderLayer(nn.Module):
         d_model: int,
         nhead: int,
         dim_feedforward: int,
-        norm: str = "bn",
-        attn_quant: str = "1bit",
-        weight_mode: str = "ste",
-        input_binarizer: str = "eq1",
-        qkv_binarizer: str = "eq1",
+        options: BinaryOptions = DEFAULT_OPTIONS,
         layerscale_init: float | None = None,
         dropout: float = 0.0,
     ):
         super().__init__()
-        self.norm1 = TokenNorm(d_model, norm)
-        self.attn = BinaryMultiHeadAttention(
-            d_model,
-            nhead,
-            attn_quant=attn_quant,
-            weight_mode=weight_mode,
-            input_binarizer=input_binarizer,
-            qkv_binarizer=qkv_binarizer,
-            norm=norm,
-            layerscale_init=layerscale_init,
-            dropout=dropout,
-        )
-        self.norm2 = TokenNorm(d_model, norm)
-        self.mlp = BinaryMLP(d_model, dim_feedforward, weight_mode, input_binarizer, norm, layerscale_init, dropout)
+        self.norm1 = TokenNorm(d_model, options.norm)
+        self.attn = BinaryMultiHeadAttention(d_model, nhead, options, layerscale_init=layerscale_init, dropout=dropout)
+        self.norm2 = TokenNorm(d_model, options.norm)
+        self.mlp = BinaryMLP(d_model, dim_feedforward, options, layerscale_init, dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, L, d_model) -> (B, L, d_model)."""

@@ -4,7 +4,8 @@ merging, and the real-valued helpers the binary blocks keep (token norms, LayerS
 A module with the attribute ``binary = True`` is a binary multiply-accumulate site: cost counters count its MACs as
 BOPs; real ``nn.Linear`` / ``nn.Conv2d`` and :class:`Matmul` (``binary = False``) are FLOPs. A BinaryLinear /
 BinaryConv2d built with ``weight_mode="real"`` or ``input_binarizer="real"`` (a full-precision twin) sets
-``binary = False`` on the instance: it is a real layer.
+``binary = False`` on the instance: it is a real layer. The binary layers and blocks take their quantization choices
+as one :class:`~biloc_core.binary.options.BinaryOptions` (``options``).
 """
 
 from __future__ import annotations
@@ -15,22 +16,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from biloc_core.binary.quantizers import (
-    REAL,
-    WEIGHT_MODES,
-    RPReLU,
-    binarize_weight,
-    make_input_binarizer,
-)
+from biloc_core.binary.options import DEFAULT_OPTIONS, NORM_KINDS, BinaryOptions
+from biloc_core.binary.quantizers import REAL, RPReLU, binarize_weight, make_input_binarizer
 from biloc_core.errors import ConfigError
-
-#: Token norms: "bn" (BatchNorm over the channel of every token, as BinaryViT / BHViT) or "ln" (LayerNorm).
-NORM_KINDS: tuple[str, ...] = ("bn", "ln")
-
-
-def _check_weight_mode(mode: str) -> None:
-    if mode not in WEIGHT_MODES:
-        raise ConfigError(f"weight mode must be one of {WEIGHT_MODES}, found {mode!r}")
 
 
 class BinaryLinear(nn.Linear):
@@ -48,7 +36,7 @@ class BinaryLinear(nn.Linear):
 
     Args:
         in_features, out_features: sizes; bias: add a real bias (default False, as the anchors).
-        weight_mode: one of :data:`WEIGHT_MODES`; input_binarizer: one of "eq1", "rsign", "none", "real".
+        options: its ``weight_mode`` and ``input_binarizer`` are this layer's.
     Shapes: (..., in_features) -> (..., out_features).
     """
 
@@ -59,15 +47,13 @@ class BinaryLinear(nn.Linear):
         in_features: int,
         out_features: int,
         bias: bool = False,
-        weight_mode: str = "ste",
-        input_binarizer: str = "eq1",
+        options: BinaryOptions = DEFAULT_OPTIONS,
     ):
-        _check_weight_mode(weight_mode)
         super().__init__(in_features, out_features, bias=bias)
-        self.weight_mode = weight_mode
-        self.input_binarizer = input_binarizer
-        self.binary = weight_mode != REAL and input_binarizer != REAL
-        self.binarize_input = make_input_binarizer(input_binarizer, in_features, channel_dim=-1)
+        self.weight_mode = options.weight_mode
+        self.input_binarizer = options.input_binarizer
+        self.binary = self.weight_mode != REAL and self.input_binarizer != REAL
+        self.binarize_input = make_input_binarizer(self.input_binarizer, in_features, channel_dim=-1)
 
     def binary_weight(self) -> torch.Tensor:
         """The binarized weight (out_features, in_features), values ±rho per row."""
@@ -89,7 +75,8 @@ class BinaryConv2d(nn.Conv2d):
     "real" weight mode / input binarizer: full precision, as in :class:`BinaryLinear`.
     Pseudo-gradients: those of the two binarizers. Sources: BiLoc Eqs. 1-2; BHViT/BinaryViT ``QuantizeConv2d``.
 
-    Args: as ``nn.Conv2d`` (padding an int, a pair or "same"), plus weight_mode and input_binarizer.
+    Args: as ``nn.Conv2d`` (padding an int, a pair or "same"), plus ``options`` (its weight_mode and
+    input_binarizer).
     Shapes: (B, in_channels, H, W) -> (B, out_channels, H', W').
     """
 
@@ -105,10 +92,8 @@ class BinaryConv2d(nn.Conv2d):
         dilation: int | tuple[int, int] = 1,
         groups: int = 1,
         bias: bool = False,
-        weight_mode: str = "ste",
-        input_binarizer: str = "eq1",
+        options: BinaryOptions = DEFAULT_OPTIONS,
     ):
-        _check_weight_mode(weight_mode)
         super().__init__(
             in_channels,
             out_channels,
@@ -119,10 +104,10 @@ class BinaryConv2d(nn.Conv2d):
             groups=groups,
             bias=bias,
         )
-        self.weight_mode = weight_mode
-        self.input_binarizer = input_binarizer
-        self.binary = weight_mode != REAL and input_binarizer != REAL
-        self.binarize_input = make_input_binarizer(input_binarizer, in_channels, channel_dim=1)
+        self.weight_mode = options.weight_mode
+        self.input_binarizer = options.input_binarizer
+        self.binary = self.weight_mode != REAL and self.input_binarizer != REAL
+        self.binarize_input = make_input_binarizer(self.input_binarizer, in_channels, channel_dim=1)
 
     def binary_weight(self) -> torch.Tensor:
         """The binarized weight (out, in / groups, kh, kw), values ±rho per output channel."""
@@ -248,7 +233,7 @@ class BinaryPatchMerging(nn.Module):
 
     Args:
         in_dim, out_dim: channels (out_dim a multiple of in_dim); in_hw: the input grid (H, W), both even;
-        weight_mode, input_binarizer: as :class:`BinaryConv2d`; norm: "bn" or "ln"; pos_embed: add the embedding.
+        options: of the conv (weight_mode, input_binarizer) and the norms (norm); pos_embed: add the embedding.
     """
 
     def __init__(
@@ -256,9 +241,7 @@ class BinaryPatchMerging(nn.Module):
         in_dim: int,
         out_dim: int,
         in_hw: tuple[int, int],
-        weight_mode: str = "ste",
-        input_binarizer: str = "eq1",
-        norm: str = "bn",
+        options: BinaryOptions = DEFAULT_OPTIONS,
         pos_embed: bool = True,
     ):
         super().__init__()
@@ -270,11 +253,9 @@ class BinaryPatchMerging(nn.Module):
         self.in_hw = (h, w)
         self.out_hw = (h // 2, w // 2)
         self.repeat = out_dim // in_dim
-        self.norm0 = TokenNorm(in_dim, norm)
-        self.conv = BinaryConv2d(
-            in_dim, out_dim, 2, stride=2, bias=False, weight_mode=weight_mode, input_binarizer=input_binarizer
-        )
-        self.norm = TokenNorm(out_dim, norm)
+        self.norm0 = TokenNorm(in_dim, options.norm)
+        self.conv = BinaryConv2d(in_dim, out_dim, 2, stride=2, bias=False, options=options)
+        self.norm = TokenNorm(out_dim, options.norm)
         self.act = RPReLU(out_dim)
         if pos_embed:
             self.pos = nn.Parameter(torch.zeros(1, self.out_hw[0] * self.out_hw[1], out_dim))

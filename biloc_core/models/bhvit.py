@@ -44,9 +44,14 @@ from biloc_core.binary.layers import (
     grid_to_tokens,
     tokens_to_grid,
 )
+from biloc_core.binary.options import BinaryOptions
 from biloc_core.binary.quantizers import REAL, RPReLU, make_input_binarizer
 from biloc_core.errors import ConfigError
 from biloc_core.models.binaryvit import PyramidBackbone, _per_stage
+
+#: BHViT's binary options (its code): centred weights, RSign binarizers, 2-bit attention; a configuration's flat
+#: keys override them (``models.registry.build_backbone``; BiLoc: Eq. 1 binarizers; ``bhvit-fp``: all "real").
+BHVIT_OPTIONS = BinaryOptions(weight_mode="centred", input_binarizer="rsign", qkv_binarizer="rsign", attn_quant="2bit")
 
 
 def shift_mean_w(grid: torch.Tensor, k: int) -> torch.Tensor:
@@ -89,7 +94,8 @@ class ShiftBranches(nn.Module):
 class MSGDC(nn.Module):
     """Multi-scale grouped dilated binary convolution token mixer (BHViT ``token_mixer``).
 
-    Forward on a grid x (B, C, H, W): ``b = binarize(x)`` (one shared learnable threshold, ``input_binarizer``);
+    Forward on a grid x (B, C, H, W): ``b = binarize(x)`` (one shared learnable threshold, the options'
+    ``input_binarizer``);
     ``y_d = RPReLU_d(BinaryConv2d_{3x3, groups 4, dilation d}(pad_d(b)))`` for d in ``dilations``;
     ``out = norm(sum_d y_d)`` -> (B, C, H, W). pad_d pads W circularly and H with zeros by d.
     The convs take the already-binary ``b`` (their ``input_binarizer`` is "none") and have a real bias. With
@@ -101,26 +107,23 @@ class MSGDC(nn.Module):
         dim: int,
         dilations: Sequence[int] = (1, 3, 5),
         groups: int = 4,
-        weight_mode: str = "centred",
-        input_binarizer: str = "rsign",
-        norm: str = "bn",
+        options: BinaryOptions = BHVIT_OPTIONS,
     ):
         super().__init__()
         if dim % groups:
             raise ConfigError(f"MSGDC needs dim divisible by groups {groups}, found {dim}")
+        input_binarizer = options.input_binarizer
         if input_binarizer == "none":
             raise ConfigError("MSGDC binarizes its real input: input_binarizer must be 'eq1', 'rsign' or 'real'")
         self.dilations = tuple(int(d) for d in dilations)
         self.binarize = make_input_binarizer(input_binarizer, dim, channel_dim=1)
-        conv_input = REAL if input_binarizer == REAL else "none"
+        conv_options = options.with_(input_binarizer=REAL if input_binarizer == REAL else "none")
         self.convs = nn.ModuleList(
-            BinaryConv2d(
-                dim, dim, 3, dilation=d, groups=groups, bias=True, weight_mode=weight_mode, input_binarizer=conv_input
-            )
+            BinaryConv2d(dim, dim, 3, dilation=d, groups=groups, bias=True, options=conv_options)
             for d in self.dilations
         )
         self.acts = nn.ModuleList(RPReLU(dim, channel_dim=1) for _ in self.dilations)
-        self.norm = TokenNorm(dim, norm)
+        self.norm = TokenNorm(dim, options.norm)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b = self.binarize(x)
@@ -140,19 +143,17 @@ class MSGDCBlock(nn.Module):
         dim: int,
         mlp_dim: int,
         hw: tuple[int, int],
-        weight_mode: str,
-        input_binarizer: str,
-        norm: str,
+        options: BinaryOptions,
         shift_kernels: Sequence[int],
         layerscale_init: float | None,
         dropout: float,
     ):
         super().__init__()
         self.hw = hw
-        self.norm1 = TokenNorm(dim, norm)
-        self.mixer = MSGDC(dim, weight_mode=weight_mode, input_binarizer=input_binarizer, norm=norm)
-        self.norm2 = TokenNorm(dim, norm)
-        self.mlp = BinaryMLP(dim, mlp_dim, weight_mode, input_binarizer, norm, layerscale_init, dropout)
+        self.norm1 = TokenNorm(dim, options.norm)
+        self.mixer = MSGDC(dim, options=options)
+        self.norm2 = TokenNorm(dim, options.norm)
+        self.mlp = BinaryMLP(dim, mlp_dim, options, layerscale_init, dropout)
         self.shifts = ShiftBranches(dim, hw, shift_kernels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -179,11 +180,7 @@ class MSMHA(nn.Module):
         heads: int,
         hw: tuple[int, int],
         window: tuple[int, int],
-        attn_quant: str,
-        weight_mode: str,
-        input_binarizer: str,
-        qkv_binarizer: str,
-        norm: str,
+        options: BinaryOptions,
         dropout: float,
     ):
         super().__init__()
@@ -196,16 +193,7 @@ class MSMHA(nn.Module):
         self.n_windows = (h // wh) * (w // ww)
         self.a1 = nn.Parameter(torch.full((dim,), 0.5))
         self.token_norm = nn.LayerNorm(dim)
-        self.attention = BinarySelfAttention(
-            dim,
-            heads,
-            attn_quant=attn_quant,
-            weight_mode=weight_mode,
-            input_binarizer=input_binarizer,
-            qkv_binarizer=qkv_binarizer,
-            norm=norm,
-            attn_dropout=dropout,
-        )
+        self.attention = BinarySelfAttention(dim, heads, options, attn_dropout=dropout)
         self.parm = nn.Parameter(torch.full((dim,), 0.5))
 
     def _split(self, grid: torch.Tensor) -> torch.Tensor:
@@ -251,23 +239,17 @@ class MSMHABlock(nn.Module):
         mlp_dim: int,
         hw: tuple[int, int],
         window: tuple[int, int],
-        attn_quant: str,
-        weight_mode: str,
-        input_binarizer: str,
-        qkv_binarizer: str,
-        norm: str,
+        options: BinaryOptions,
         shift_kernels: Sequence[int],
         layerscale_init: float | None,
         dropout: float,
     ):
         super().__init__()
-        self.norm1 = TokenNorm(dim, norm)
-        self.mixer = MSMHA(
-            dim, heads, hw, window, attn_quant, weight_mode, input_binarizer, qkv_binarizer, norm, dropout
-        )
-        self.proj = BinaryProjection(dim, weight_mode, input_binarizer, norm, layerscale_init, dropout)
-        self.norm2 = TokenNorm(dim, norm)
-        self.mlp = BinaryMLP(dim, mlp_dim, weight_mode, input_binarizer, norm, layerscale_init, dropout)
+        self.norm1 = TokenNorm(dim, options.norm)
+        self.mixer = MSMHA(dim, heads, hw, window, options, dropout)
+        self.proj = BinaryProjection(dim, options, layerscale_init, dropout)
+        self.norm2 = TokenNorm(dim, options.norm)
+        self.mlp = BinaryMLP(dim, mlp_dim, options, layerscale_init, dropout)
         self.shifts = ShiftBranches(dim, hw, shift_kernels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -293,10 +275,9 @@ class BHViT(PyramidBackbone):
         dims, depths, heads, mlp_dims: per stage (paper: [64,128,256,512], [3,4,8,4], [1,1,4,8],
         [512,1024,1024,2048]; tiny depths [2,2,6,2]); windows: per-stage (wh, ww), used by attention stages;
         conv_stages: number of leading MSGDC stages (2); shift_kernels: rolling-mean sizes ((3, 5); () disables);
-        attn_quant: "2bit" (BHViT) | "1bit" | "none"; weight_mode: "centred" (BHViT) | "ste" | "eq2" | "real";
-        input_binarizer, qkv_binarizer: "rsign" (BHViT code) | "eq1" (BiLoc Eq. 1) | "real"; norm: "bn" | "ln";
-        (``weight_mode``, ``input_binarizer``, ``qkv_binarizer`` "real" and ``attn_quant`` "none" give the
-        full-precision twin, preset ``bhvit-fp``: the same network with every binary site real);
+        options: the binary options (default :data:`BHVIT_OPTIONS`; ``weight_mode``, ``input_binarizer``,
+        ``qkv_binarizer`` "real" and ``attn_quant`` "none" give the full-precision twin, preset ``bhvit-fp``: the
+        same network with every binary site real);
         real_merging: real patch merging (``--some-fp``, default) or binary; layerscale_init: 0.1; dropout.
     Attribute ``feature_dim`` = dims[-1].
     """
@@ -315,11 +296,7 @@ class BHViT(PyramidBackbone):
         windows: Sequence[tuple[int, int]] = ((4, 8), (2, 8), (2, 4), (1, 4)),
         conv_stages: int = 2,
         shift_kernels: Sequence[int] = (3, 5),
-        attn_quant: str = "2bit",
-        weight_mode: str = "centred",
-        input_binarizer: str = "rsign",
-        qkv_binarizer: str = "rsign",
-        norm: str = "bn",
+        options: BinaryOptions = BHVIT_OPTIONS,
         real_merging: bool = True,
         layerscale_init: float | None = 0.1,
         dropout: float = 0.0,
@@ -332,6 +309,7 @@ class BHViT(PyramidBackbone):
         heads = _per_stage("heads", heads, n)
         mlp_dims = _per_stage("mlp_dims", mlp_dims, n)
         windows = [(int(w[0]), int(w[1])) for w in _per_stage("windows", windows, n)]
+        norm = options.norm
         hw = self._init_pyramid(in_channels, image_hw, patch, dims, norm)
         for s in range(n):
             self.grids.append(hw)
@@ -341,9 +319,7 @@ class BHViT(PyramidBackbone):
                         dims[s],
                         mlp_dims[s],
                         hw,
-                        weight_mode,
-                        input_binarizer,
-                        norm,
+                        options,
                         shift_kernels,
                         layerscale_init,
                         dropout,
@@ -358,11 +334,7 @@ class BHViT(PyramidBackbone):
                         mlp_dims[s],
                         hw,
                         windows[s],
-                        attn_quant,
-                        weight_mode,
-                        input_binarizer,
-                        qkv_binarizer,
-                        norm,
+                        options,
                         shift_kernels,
                         layerscale_init,
                         dropout,
@@ -374,7 +346,7 @@ class BHViT(PyramidBackbone):
                 if real_merging:
                     merge: nn.Module = RealPatchMerging(dims[s], dims[s + 1], hw, norm)
                 else:
-                    merge = BinaryPatchMerging(dims[s], dims[s + 1], hw, weight_mode, input_binarizer, norm)
+                    merge = BinaryPatchMerging(dims[s], dims[s + 1], hw, options)
                 self.merges.append(merge)
                 hw = (hw[0] // 2, hw[1] // 2)
         self.norm = TokenNorm(self.feature_dim, norm)

@@ -34,8 +34,13 @@ from biloc_core.binary.layers import (
     grid_to_tokens,
     tokens_to_grid,
 )
+from biloc_core.binary.options import BinaryOptions
 from biloc_core.errors import ConfigError
 from biloc_core.models.reactnet_vit import check_image, token_grid
+
+#: BinaryViT's binary options (its code): centred weights of the linears (``QuantizeLinear``), RSign binarizers,
+#: 1-bit attention; a configuration's flat keys override them (``models.registry.build_backbone``).
+BINARYVIT_OPTIONS = BinaryOptions(weight_mode="centred", input_binarizer="rsign", qkv_binarizer="rsign")
 
 
 def avg_pool_w_circular(grid: torch.Tensor, k: int) -> torch.Tensor:
@@ -65,32 +70,19 @@ class BinaryViTBlock(nn.Module):
         mlp_dim: int,
         hw: tuple[int, int],
         kv_reduction: tuple[int, int],
-        attn_quant: str,
-        weight_mode: str,
-        input_binarizer: str,
-        qkv_binarizer: str,
-        norm: str,
+        options: BinaryOptions,
         pool_kernels: Sequence[int],
         layerscale_init: float | None,
         dropout: float,
     ):
         super().__init__()
         self.hw = hw
-        self.norm1 = TokenNorm(dim, norm)
+        self.norm1 = TokenNorm(dim, options.norm)
         self.attn = BinaryMultiHeadAttention(
-            dim,
-            heads,
-            attn_quant=attn_quant,
-            weight_mode=weight_mode,
-            input_binarizer=input_binarizer,
-            qkv_binarizer=qkv_binarizer,
-            norm=norm,
-            kv_reduction=kv_reduction,
-            layerscale_init=layerscale_init,
-            dropout=dropout,
+            dim, heads, options, kv_reduction=kv_reduction, layerscale_init=layerscale_init, dropout=dropout
         )
-        self.norm2 = TokenNorm(dim, norm)
-        self.mlp = BinaryMLP(dim, mlp_dim, weight_mode, input_binarizer, norm, layerscale_init, dropout)
+        self.norm2 = TokenNorm(dim, options.norm)
+        self.mlp = BinaryMLP(dim, mlp_dim, options, layerscale_init, dropout)
         self.pool_kernels = tuple(int(k) for k in pool_kernels)
         self.pool_scales_w = nn.ModuleList(LayerScale(dim, 0.0) for _ in self.pool_kernels)
         self.pool_scales_h = nn.ModuleList(LayerScale(dim, 0.0) for _ in self.pool_kernels)
@@ -168,10 +160,9 @@ class BinaryViT(PyramidBackbone):
         in_channels, image_hw, patch: the input and the stem patch (4 x 16: 8 x 32 tokens);
         dims, depths, heads, mlp_dims: per stage (paper: [64,128,256,512], [3,4,8,4], [1,2,4,8],
         [512,1024,1024,2048]); kv_reductions: per-stage (rh, rw); pool_kernels: multi-branch pool sizes ((3, 5);
-        () disables them); attn_quant: "1bit" (BinaryViT) | "none" | "2bit"; weight_mode: of the linears
-        ("centred" as BinaryViT's QuantizeLinear); conv_weight_mode: of the patch-merging convs ("ste" as
-        BinaryViT's QuantizeConv2d, which does not centre); input_binarizer, qkv_binarizer: "rsign" | "eq1";
-        norm: "bn" | "ln"; real_merging: real patch merging (BinaryViT's ``--some-fp``) instead of binary
+        () disables them); options: the binary options (default :data:`BINARYVIT_OPTIONS`; its weight_mode is
+        that of the linears); conv_weight_mode: of the patch-merging convs ("ste" as BinaryViT's QuantizeConv2d,
+        which does not centre); real_merging: real patch merging (BinaryViT's ``--some-fp``) instead of binary
         (default False, as ``run_binaryvit-small-patch4-224.sh``); layerscale_init: 0.1 (None disables); dropout.
     Attribute ``feature_dim`` = dims[-1].
     """
@@ -187,12 +178,8 @@ class BinaryViT(PyramidBackbone):
         mlp_dims: Sequence[int] = (512, 1024, 1024, 2048),
         kv_reductions: Sequence[tuple[int, int]] = ((4, 4), (2, 2), (1, 1), (1, 1)),
         pool_kernels: Sequence[int] = (3, 5),
-        attn_quant: str = "1bit",
-        weight_mode: str = "centred",
+        options: BinaryOptions = BINARYVIT_OPTIONS,
         conv_weight_mode: str = "ste",
-        input_binarizer: str = "rsign",
-        qkv_binarizer: str = "rsign",
-        norm: str = "bn",
         real_merging: bool = False,
         layerscale_init: float | None = 0.1,
         dropout: float = 0.0,
@@ -205,6 +192,7 @@ class BinaryViT(PyramidBackbone):
         heads = _per_stage("heads", heads, n)
         mlp_dims = _per_stage("mlp_dims", mlp_dims, n)
         kv_reductions = [(int(r[0]), int(r[1])) for r in _per_stage("kv_reductions", kv_reductions, n)]
+        norm = options.norm
         hw = self._init_pyramid(in_channels, image_hw, patch, dims, norm)
         for s in range(n):
             rh, rw = kv_reductions[s]
@@ -219,11 +207,7 @@ class BinaryViT(PyramidBackbone):
                         mlp_dims[s],
                         hw,
                         (rh, rw),
-                        attn_quant,
-                        weight_mode,
-                        input_binarizer,
-                        qkv_binarizer,
-                        norm,
+                        options,
                         pool_kernels,
                         layerscale_init,
                         dropout,
@@ -235,7 +219,7 @@ class BinaryViT(PyramidBackbone):
                 if real_merging:
                     merge: nn.Module = RealPatchMerging(dims[s], dims[s + 1], hw, norm)
                 else:
-                    merge = BinaryPatchMerging(dims[s], dims[s + 1], hw, conv_weight_mode, input_binarizer, norm)
+                    merge = BinaryPatchMerging(dims[s], dims[s + 1], hw, options.with_(weight_mode=conv_weight_mode))
                 self.merges.append(merge)
                 hw = (hw[0] // 2, hw[1] // 2)
         self.norm = TokenNorm(self.feature_dim, norm)

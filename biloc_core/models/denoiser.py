@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from biloc_core.binary.attention import BinaryTransformerEncoderLayer
+from biloc_core.binary.options import OPTION_NAMES, split_options
 from biloc_core.errors import ConfigError
 from biloc_core.geometry import POSE_DIM
 from biloc_core.models.ops import Matmul
@@ -105,28 +107,26 @@ class RealEncoderLayer(nn.Module):
         return x + self.dropout(self.linear2(self.dropout(F.relu(self.linear1(self.norm2(x))))))
 
 
-#: Defaults of the students' binary decoder layers (``biloc_core.binary.attention.BinaryTransformerEncoderLayer``):
-#: BatchNorm on tokens (foldable into the packed kernels' output transform), BinaryViT's 1-bit attention matrix
-#: (the decoder is fully binary), the unscaled STE of the BNN codebases, Eq. 1 activation binarizers.
-BINARY_LAYER_DEFAULTS: dict[str, object] = {
-    "norm": "bn",
-    "attn_quant": "1bit",
-    "weight_mode": "ste",
-    "input_binarizer": "eq1",
-    "qkv_binarizer": "eq1",
-    "layerscale_init": None,
-}
+#: The keys of a binary decoder's ``binary_options`` besides the binary options themselves
+#: (:data:`~biloc_core.binary.options.OPTION_NAMES`: BatchNorm on tokens, foldable into the packed kernels' output
+#: transform, BinaryViT's 1-bit attention matrix, the unscaled STE of the BNN codebases, Eq. 1 activation
+#: binarizers by default): the LayerScale init of both branches (None, the default: no LayerScale).
+DECODER_LAYER_KEYS: tuple[str, ...] = ("layerscale_init",)
 
 
 def make_binary_layer(d_model: int, heads: int, ffn_dim: int, dropout: float, **options: object) -> nn.Module:
-    """A fully binary encoder layer (binary linear layers and binary attention; norms, softmax, shortcuts real)."""
-    from biloc_core.binary.attention import BinaryTransformerEncoderLayer
+    """A fully binary encoder layer (binary linear layers and binary attention; norms, softmax, shortcuts real).
 
-    unknown = set(options) - set(BINARY_LAYER_DEFAULTS)
+    ``options``: the decoder's flat ``binary_options`` (:class:`~biloc_core.binary.options.BinaryOptions` fields
+    over its defaults, and :data:`DECODER_LAYER_KEYS`)."""
+    binary, rest = split_options(options)
+    unknown = set(rest) - set(DECODER_LAYER_KEYS)
     if unknown:
-        raise ConfigError(f"unknown binary decoder options {sorted(unknown)}; known: {sorted(BINARY_LAYER_DEFAULTS)}")
-    kw = {**BINARY_LAYER_DEFAULTS, **options}
-    return BinaryTransformerEncoderLayer(d_model, heads, ffn_dim, dropout=dropout, **kw)  # type: ignore[arg-type]
+        known = sorted((*OPTION_NAMES, *DECODER_LAYER_KEYS))
+        raise ConfigError(f"unknown binary decoder options {sorted(unknown)}; known: {known}")
+    return BinaryTransformerEncoderLayer(
+        d_model, heads, ffn_dim, binary, layerscale_init=rest.get("layerscale_init"), dropout=dropout
+    )
 
 
 class PoseDenoiser(nn.Module):

@@ -15,7 +15,12 @@ from torch import nn
 
 from biloc_core.binary.attention import BinaryTransformerEncoderLayer
 from biloc_core.binary.layers import FramePooling, TokenNorm, grid_to_tokens
+from biloc_core.binary.options import BinaryOptions
 from biloc_core.errors import ConfigError
+
+#: ReActNet-DeiT's binary options (BinaryViT's code): centred weights, RSign binarizers, 1-bit attention; a
+#: configuration's flat keys override them (``models.registry.build_backbone``).
+REACTNET_OPTIONS = BinaryOptions(weight_mode="centred", input_binarizer="rsign", qkv_binarizer="rsign")
 
 
 def check_image(x: torch.Tensor, in_channels: int, image_hw: tuple[int, int]) -> None:
@@ -48,9 +53,7 @@ class ReActNetViT(nn.Module):
     Args:
         in_channels: input channels (5: range, x, y, z, intensity); image_hw: (H, W); patch: (ph, pw);
         dim: token width (DeiT-S 384); depth: layers (12); heads: attention heads (6); mlp_dim: MLP width (1536);
-        attn_quant: "none" | "1bit" | "2bit"; weight_mode: "eq2" | "ste" | "centred";
-        input_binarizer: "eq1" | "rsign" (of the binary linears); qkv_binarizer: "eq1" | "rsign";
-        norm: "bn" | "ln"; cls_token: prepend a learned CLS token; dropout.
+        options: the binary options (default :data:`REACTNET_OPTIONS`); cls_token: prepend a learned CLS token; dropout.
     Attribute ``feature_dim`` = dim.
     """
 
@@ -63,11 +66,7 @@ class ReActNetViT(nn.Module):
         depth: int = 12,
         heads: int = 6,
         mlp_dim: int = 1536,
-        attn_quant: str = "1bit",
-        weight_mode: str = "centred",
-        input_binarizer: str = "rsign",
-        qkv_binarizer: str = "rsign",
-        norm: str = "bn",
+        options: BinaryOptions = REACTNET_OPTIONS,
         cls_token: bool = True,
         dropout: float = 0.0,
     ):
@@ -86,21 +85,10 @@ class ReActNetViT(nn.Module):
         self.pos_embed = nn.Parameter(torch.zeros(1, n_tokens, dim))
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         self.blocks = nn.ModuleList(
-            BinaryTransformerEncoderLayer(
-                dim,
-                heads,
-                mlp_dim,
-                norm=norm,
-                attn_quant=attn_quant,
-                weight_mode=weight_mode,
-                input_binarizer=input_binarizer,
-                qkv_binarizer=qkv_binarizer,
-                layerscale_init=None,
-                dropout=dropout,
-            )
+            BinaryTransformerEncoderLayer(dim, heads, mlp_dim, options, layerscale_init=None, dropout=dropout)
             for _ in range(depth)
         )
-        self.norm = TokenNorm(dim, norm)
+        self.norm = TokenNorm(dim, options.norm)
         self.pool = FramePooling(dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -22,6 +22,7 @@ from typing import Any
 
 from torch import nn
 
+from biloc_core.binary.options import OPTION_NAMES, fold_options
 from biloc_core.diffusion import DiffusionConfig, DiffusionSchedule
 from biloc_core.errors import ConfigError
 from biloc_core.models.denoiser import PoseDenoiser
@@ -255,8 +256,11 @@ def backbone_class(cfg: BackboneConfig) -> type[nn.Module]:
         from biloc_core.models.bhvit import BHViT as cls
     params = inspect.signature(cls.__init__).parameters
     if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        accepted = sorted(n for n in params if n not in ("self", "in_channels", "image_hw"))
-        unknown = sorted(set(cfg.kwargs) - set(params))
+        names = set(params) - {"self", "in_channels", "image_hw"}
+        if "options" in names:  # the binary options arrive as flat keys (binary.options.OPTION_NAMES)
+            names = (names - {"options"}) | set(OPTION_NAMES)
+        accepted = sorted(names)
+        unknown = sorted(set(cfg.kwargs) - names)
         if unknown:
             raise ConfigError(
                 f"backbone {cfg.kind!r} ({cls.__name__}) takes no argument {', '.join(map(repr, unknown))} (set in "
@@ -272,6 +276,7 @@ def build_backbone(cfg: BackboneConfig, in_channels: int = 5, image_hw: tuple[in
         kwargs["windows"] = tuple(tuple(w) for w in kwargs["windows"])
     kwargs.update(in_channels=in_channels, image_hw=tuple(image_hw))
     cls = backbone_class(cfg)
+    kwargs = fold_options(cls, kwargs)  # the class's own binary options, the configuration's flat keys over them
     try:
         return cls(**kwargs)
     except TypeError as err:

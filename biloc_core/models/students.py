@@ -8,6 +8,7 @@ from typing import Any
 
 from torch import nn
 
+from biloc_core.binary.options import fold_options
 from biloc_core.errors import ConfigError
 from biloc_core.models.bhvit import BHViT
 from biloc_core.models.binaryvit import BinaryViT
@@ -20,7 +21,8 @@ STUDENT_KINDS: Mapping[str, type[nn.Module]] = MappingProxyType(
 
 
 def build_student_backbone(kind: str, **kwargs: Any) -> nn.Module:
-    """Build the student backbone ``kind`` ("reactnet" | "binaryvit" | "bhvit") with constructor ``kwargs``.
+    """Build the student backbone ``kind`` ("reactnet" | "binaryvit" | "bhvit") with constructor ``kwargs`` (the
+    binary options as flat keys, as in a model configuration: :func:`~biloc_core.binary.options.fold_options`).
 
     Every backbone maps a (B, 5, 32, 512) normalised range image to (B, feature_dim) and has ``feature_dim``.
     Raises ConfigError for an unknown kind or argument.
@@ -28,6 +30,6 @@ def build_student_backbone(kind: str, **kwargs: Any) -> nn.Module:
     if kind not in STUDENT_KINDS:
         raise ConfigError(f"student backbone kind must be one of {sorted(STUDENT_KINDS)}, found {kind!r}")
     try:
-        return STUDENT_KINDS[kind](**kwargs)
+        return STUDENT_KINDS[kind](**fold_options(STUDENT_KINDS[kind], kwargs))
     except TypeError as err:
         raise ConfigError(f"bad arguments for student backbone {kind!r}: {err}") from err
