@@ -18,8 +18,9 @@ import sys
 
 EPILOG = """\
 examples:
-  biloc localize --model biloc.deploy.safetensors --bags data/tiny/test_00 --out loc/test_00
-  biloc localize --model runs/biloc --bags a b --hypotheses 16 --seed 3 --threads 2 --out loc/ab
+  biloc localize --model models/tiny_biloc.deploy.safetensors --bags data/tiny/test_00 --out loc/test_00
+  biloc localize --model runs/tiny_biloc --bags data/tiny/test_00 data/tiny/val_00 --hypotheses 16 --seed 3 \
+      --threads 2 --out loc/two_bags
   biloc score --estimates loc/test_00/estimates --truth data/tiny/test_00 --out score/test_00
 """
 

@@ -20,8 +20,9 @@ import argparse
 
 EPILOG = """\
 examples:
-  biloc score --estimates rec/pose_bag --truth sim/test_0 --out score/test_0
-  biloc score --estimates rec/ --truth sim/test_0 --train-bags sim/train_0 sim/train_1 --out score/test_0
+  biloc score --estimates loc/test_00/estimates --truth data/tiny/test_00 --out score/test_00
+  biloc score --estimates loc/test_00/estimates --truth data/tiny/test_00 --train-bags data/tiny/train_00 \
+      --out score/test_00_baselines
   biloc score --estimates localize_out/estimates --truth nclt/2012-02-12 --topic /pose --no-plots --out s
 """
 
