@@ -1,4 +1,5 @@
-"""The one safetensors reader / writer (checkpoints, model files, deploy files): atomic, durable, checked."""
+"""The one safetensors reader / writer (checkpoints, model files, deploy files): atomic, durable, checked (a failed
+write keeping the previous file: test_checkpoint)."""
 
 from __future__ import annotations
 
@@ -28,23 +29,6 @@ def test_write_is_durable_readable_and_world_readable(tmp_path, monkeypatch) -> 
     assert safetensors_io.json_entry(meta, "a", path) == [1, 2]
     assert torch.equal(safetensors_io.read_tensors(path)["w"], torch.arange(6.0).reshape(2, 3))
     assert sorted(p.name for p in path.parent.iterdir()) == ["f.safetensors"]
-
-
-def test_failed_write_keeps_the_previous_file(tmp_path, monkeypatch) -> None:
-    path = tmp_path / "f.safetensors"
-    safetensors_io.write_file(path, {"w": torch.zeros(2)}, {"format": "x/1"})
-    before = path.read_bytes()
-
-    def broken(tensors, filename, metadata=None):
-        with open(filename, "wb") as fh:
-            fh.write(b"partial")
-        raise OSError("disk full")
-
-    monkeypatch.setattr(safetensors_io, "save_file", broken)
-    with pytest.raises(OSError, match="disk full"):
-        safetensors_io.write_file(path, {"w": torch.ones(2)}, {"format": "x/1"})
-    assert path.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.safetensors"]
 
 
 def test_reads_refuse_missing_corrupt_and_foreign_files(tmp_path) -> None:

@@ -25,13 +25,24 @@ from torch import nn
 from biloc_core.binary.options import OPTION_NAMES, fold_options
 from biloc_core.diffusion import DiffusionConfig, DiffusionSchedule
 from biloc_core.errors import ConfigError
+from biloc_core.models.bhvit import BHViT
+from biloc_core.models.binaryvit import BinaryViT
 from biloc_core.models.denoiser import PoseDenoiser
 from biloc_core.models.localizer import Localizer
+from biloc_core.models.reactnet_vit import ReActNetViT
+from biloc_core.models.teacher import TeacherEncoder
 
 WIDTH_FACTOR = 1 / 8
 DEPTH_FACTOR = 1 / 2
 
-BACKBONE_KINDS = ("teacher", "reactnet_vit", "binaryvit", "bhvit")
+#: The frame encoder class of each backbone kind.
+BACKBONE_CLASSES: dict[str, type[nn.Module]] = {
+    "teacher": TeacherEncoder,
+    "reactnet_vit": ReActNetViT,
+    "binaryvit": BinaryViT,
+    "bhvit": BHViT,
+}
+BACKBONE_KINDS = tuple(BACKBONE_CLASSES)
 
 #: backbone / decoder keyword arguments that are widths and depths (scaled by the CPU-scale factors)
 _WIDTH_KEYS = {"dim", "dims", "mlp_dim", "mlp_dims", "stem_base", "stem_hidden"}
@@ -246,14 +257,7 @@ def get_config(name: str) -> ModelConfig:
 def backbone_class(cfg: BackboneConfig) -> type[nn.Module]:
     """The encoder class of ``cfg.kind``. ConfigError (one line: the unknown names and the accepted ones) when
     ``cfg.kwargs`` names an argument the class does not take; checked without building anything."""
-    if cfg.kind == "teacher":
-        from biloc_core.models.teacher import TeacherEncoder as cls
-    elif cfg.kind == "reactnet_vit":
-        from biloc_core.models.reactnet_vit import ReActNetViT as cls
-    elif cfg.kind == "binaryvit":
-        from biloc_core.models.binaryvit import BinaryViT as cls
-    else:
-        from biloc_core.models.bhvit import BHViT as cls
+    cls = BACKBONE_CLASSES[cfg.kind]
     params = inspect.signature(cls.__init__).parameters
     if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
         names = set(params) - {"self", "in_channels", "image_hw"}
