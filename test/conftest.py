@@ -52,9 +52,9 @@ def missing_real_bags() -> list[Path]:
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
-    """A test marked ``real_bags`` without the bags: skipped with what is missing and where it was looked for;
-    under CI ($CI set) a failure, so CI never passes without them."""
-    if item.get_closest_marker("real_bags") is None:
+    """A test marked ``real_bags`` (or using the ``real_bags`` fixture) without the bags: skipped with what is
+    missing and where it was looked for; under CI ($CI set) a failure, so CI never passes without them."""
+    if item.get_closest_marker("real_bags") is None and "real_bags" not in getattr(item, "fixturenames", ()):
         return
     missing = missing_real_bags()
     if missing:
@@ -71,3 +71,38 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 @pytest.fixture(scope="session")
 def real_bags() -> list[Path]:
     return REAL_BAGS
+
+
+# -- ROS integration (test/ros_harness.py) ---------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def ros_prefix(tmp_path_factory):
+    """The package colcon-built once per run into a temporary prefix (a ``ros_harness.RosPrefix``): ``.env`` for
+    child processes, ``.executable(name)`` resolved as ``ros2 run biloc_ros name``. Also sets the DDS environment
+    (own ROS_DOMAIN_ID, localhost discovery, the shipped large-SHM profile limited to loopback) in os.environ
+    before any rclpy.init. Parallel pytest runs on one machine: set BILOC_TEST_DOMAIN_ID to a distinct id each."""
+    from ros_harness import build_package, configure_dds_env, loopback_shm_profile
+
+    configure_dds_env(loopback_shm_profile(tmp_path_factory.mktemp("dds")))
+    return build_package(tmp_path_factory.mktemp("colcon"))
+
+
+@pytest.fixture
+def ros_client(ros_prefix):
+    """A ``ros_harness.RosClient`` (own rclpy Context, node, executor) for one test, shut down after it."""
+    from ros_harness import RosClient
+
+    client = RosClient()
+    yield client
+    client.close()
+
+
+@pytest.fixture(scope="session")
+def tf2_msgs_env(ros_prefix, tmp_path_factory):
+    """The tf2_msgs stand-in built once per run (a ``ros_harness.Tf2Msgs``), already importable in the test process;
+    ``.with_env(ros_prefix.env)`` is the environment in which a child process imports it too (``ros_prefix.env``
+    itself stays without it). On a real ROS install it is the real package and nothing is built."""
+    from ros_harness import build_tf2_msgs
+
+    tf2 = build_tf2_msgs(tmp_path_factory.mktemp("tf2_ws"))
+    tf2.activate()
+    return tf2
