@@ -28,9 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from biloc_core.data.cache import CachedBag, CacheSettings, FrameCache
+from biloc_core.bags.reader import default_cloud_topic, iter_clouds, open_bag
+from biloc_core.data.cache import SHARD, CachedBag, CacheSettings, FrameCache, bag_key, partial_dir, publish_dir
 from biloc_core.errors import CacheError, ConfigError
 from biloc_core.geometry import compose, invert, quat_from_euler, quat_mul, quat_normalize, transform_points
+from biloc_core.projection import project
 
 LABEL_MODES = ("consistent", "diffloc")
 
@@ -131,10 +133,6 @@ def build_augmented_copies(
     Returns:
         the :class:`~biloc_core.data.cache.CachedBag` parts, copy-major (copy 0 of every bag, then copy 1, ...).
     """
-    from biloc_core.bags.reader import default_cloud_topic, iter_clouds, open_bag
-    from biloc_core.data.cache import SHARD, bag_key, partial_dir, publish_dir
-    from biloc_core.projection import project
-
     if label_mode not in LABEL_MODES:
         raise ConfigError(f"label mode must be one of {LABEL_MODES}; found {label_mode!r}")
     params = dict(params or {})

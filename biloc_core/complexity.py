@@ -29,6 +29,8 @@ import torch
 from torch import nn
 
 from biloc_core.errors import ConfigError
+from biloc_core.models.ops import Matmul
+from biloc_core.models.registry import build_model, get_config
 from biloc_core.window_rule import WINDOW
 
 BOPS_PER_OP = 64
@@ -62,8 +64,6 @@ def _is_conv(m: nn.Module) -> bool:
 
 
 def _is_product(m: nn.Module) -> bool:
-    from biloc_core.models.ops import Matmul
-
     if _is_linear(m) or _is_conv(m) or not hasattr(type(m), "binary"):
         return False
     return isinstance(m, Matmul) or callable(getattr(type(m), "macs", None))
@@ -281,8 +281,6 @@ def measure_preset(name: str, steps: int = 10, device: str = "auto") -> CostRepo
     arithmetic), CPU for models with binary sites (their quantizers decompose slowly on meta; their float
     emulation is cheap).
     """
-    from biloc_core.models.registry import build_model, get_config
-
     cfg = get_config(name)
     if device not in ("auto", "cpu", "meta"):
         raise ConfigError(f"device must be 'auto', 'cpu' or 'meta', got {device!r}")

@@ -26,6 +26,8 @@ import torch
 from torch import nn
 
 from biloc_core import safetensors_io
+from biloc_core.binary.layers import BinaryConv2d, BinaryLinear
+from biloc_core.binary.quantizers import sign_pm1
 from biloc_core.deploy.fused import fuse_runtime
 from biloc_core.deploy.layers import (
     FoldedBatchNorm,
@@ -141,9 +143,6 @@ def decision_flips(train_model: nn.Module, deploy_model: nn.Module, run: Callabl
     moved a value across its threshold. Blocks that run as one C call (``record_taps``) report the float inputs of
     their binary linears / convs as taps, which stand in for those layers' inputs.
     """
-    from biloc_core.binary.layers import BinaryConv2d, BinaryLinear
-    from biloc_core.binary.quantizers import sign_pm1
-
     train_signs: dict[str, list[torch.Tensor]] = {}
     deploy_signs: dict[str, list[torch.Tensor]] = {}
     handles = []
