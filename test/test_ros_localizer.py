@@ -75,6 +75,9 @@ def test_poses_equal_the_pipeline_and_bad_input_is_dropped_and_counted(ros_prefi
         "max_scan_age_s": 5.0,
         "diagnostics_period_s": 0.2,
         "global_frame": "world",
+        # the committed model's K = 4 spread on this drive is near the default 5 m threshold (5.7 m on AMD EPYC
+        # avx512): this test checks counters and an OK status; the ambiguity gate has its own test below
+        "ambiguity_threshold_m": 1000.0,
     }
     pfile = params_file(tmp_path / "params.yaml", values)
     poses = ros_client.collect("/robot/pose", PoseCov)
