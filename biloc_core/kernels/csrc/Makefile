@@ -10,7 +10,7 @@ QEMU ?= qemu-aarch64
 QEMU_LD_PREFIX ?= /usr/aarch64-linux-gnu
 OUT ?= $(CURDIR)/../../../build/kernels
 BK_FLAGS := -std=c99 -ffp-contract=off -Wall -Wextra -pedantic
-SRC := bk_core.c bk_scalar.c bk_x86.c bk_neon.c bk_trunk.c bk_decode.c
+SRC := bk_core.c bk_scalar.c bk_x86.c bk_neon.c bk_trunk.c bk_trunk_avx2.c bk_trunk_avx512.c bk_decode.c
 HDR := bitkernels.h bk_internal.h
 
 .PHONY: test test-aarch64 clean

@@ -67,6 +67,19 @@ void bk_micro_neon(int op, const uint64_t *const *arows, int planes, size_t pstr
 uint64_t bk_stream_neon(const uint64_t *a, const uint64_t *b, size_t n, size_t reps);
 #endif
 
+/* bk_trunk.c's compute functions per build (the portable one, and on x86 the AVX2 / AVX-512 compiled copies of
+ * bk_trunk_avx2.c / bk_trunk_avx512.c); the public entry points call the build of the resolved path. */
+#define BK_TRUNK_DECLARE(sfx)                                                                                         \
+    int bk_transformer_f32##sfx(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L, float *taps, \
+                                int path);                                                                           \
+    int bk_msmha_f32##sfx(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path);       \
+    int bk_msgdc_f32##sfx(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path);
+BK_TRUNK_DECLARE(_portable)
+#ifdef BK_X86
+BK_TRUNK_DECLARE(_avx2)
+BK_TRUNK_DECLARE(_avx512)
+#endif
+
 /* Token LayerNorm of one row (bk_trunk.c): moments in double, then y = (x * rstd + (-rstd * mean)) * g + b. */
 void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y);
 

@@ -6,12 +6,26 @@
  * steps are written op by op in the order the deploy runtime's torch code runs them (one IEEE float32 operation
  * each, no FMA: the core is built with -ffp-contract=off), so outside the softmax (libm expf here, torch's own
  * vectorised exp there) the results are bit-equal to that runtime.
+ *
+ * The compute functions (bk_transformer_f32, bk_msmha_f32, bk_msgdc_f32) are compiled once per x86 dispatch path:
+ * here as the portable build (suffix _portable), and in bk_trunk_avx2.c / bk_trunk_avx512.c, which include this file
+ * under a target pragma (BK_TRUNK_CLONE, suffix _avx2 / _avx512), so that the compiler vectorises their elementwise
+ * loops for the path's vector width. The loops are written without reassociation (every sum in its order, one IEEE
+ * float32 operation per step, no FMA), so every build gives the same bits; the public entry points at the end of
+ * the portable build pick the build of the resolved path.
  */
+#ifndef BK_TRUNK_CLONE
 #include "bk_internal.h"
 
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+
+#define BK_TRUNK_SUFFIX _portable
+#endif
+#define BK_TRUNK_CAT2(a, b) a##b
+#define BK_TRUNK_CAT(a, b) BK_TRUNK_CAT2(a, b)
+#define BK_TRUNK_NAME(name) BK_TRUNK_CAT(name, BK_TRUNK_SUFFIX)
 
 /* u >= 0 ? u : a, as a bit select (branch-free: a float ?: with a multiply in one arm stays a mispredicted branch) */
 static float bk_select_nonneg(float u, float a) {
@@ -161,11 +175,13 @@ static int bk_tlayer_valid(const bk_tlayer *l) {
     return 1;
 }
 
+#ifndef BK_TRUNK_CLONE
 size_t bk_tlayer_tap_floats(const bk_tlayer *layers, size_t n_layers, size_t T) {
     size_t i, n = 0;
     for (i = 0; i < n_layers; ++i) n += T * (3 * layers[i].d + layers[i].ffn);
     return n;
 }
+#endif
 
 /* Scratch of a run: float rows for the attention's sequences (rows_att) and for the tokens (T), attention blocks. */
 typedef struct {
@@ -314,7 +330,8 @@ static int bk_add_shifts(float *x, const float *o, const float *n, size_t B, siz
     return BK_OK;
 }
 
-int bk_transformer_f32(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L, float *taps, int path) {
+int BK_TRUNK_NAME(bk_transformer_f32)(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L,
+                                      float *taps, int path) {
     const size_t T = B * L;
     const bk_tlayer *ls[256];
     size_t li, i;
@@ -367,6 +384,7 @@ static int bk_msmha_valid(const bk_msmha *b) {
 
 static size_t bk_msmha_windows(const bk_msmha *b) { return (b->H / b->wh) * (b->W / b->ww); }
 
+#ifndef BK_TRUNK_CLONE
 size_t bk_msmha_tap_floats(const bk_msmha *blocks, size_t n_blocks, size_t B) {
     size_t i, n = 0;
     for (i = 0; i < n_blocks; ++i) {
@@ -376,6 +394,7 @@ size_t bk_msmha_tap_floats(const bk_msmha *blocks, size_t n_blocks, size_t B) {
     }
     return n;
 }
+#endif
 
 /* torch's nearest-neighbour source index (upsample_nearest2d without scales) for output index o */
 static size_t bk_nearest(size_t o, size_t in, size_t out) {
@@ -388,7 +407,7 @@ static size_t bk_nearest(size_t o, size_t in, size_t out) {
 
 /* Token LayerNorm of one row of C values: mean and biased variance accumulated in double, then torch's form
  * y = (x * rstd + (-rstd * mean)) * g + b in float32 (torch accumulates its moments differently: equal to ~1 ulp). */
-void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y) {
+static void bk_ln_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y) {
     double mean = 0.0, var = 0.0;
     float rstd, shift;
     size_t c;
@@ -406,7 +425,7 @@ void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, 
     }
 }
 
-int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
+int BK_TRUNK_NAME(bk_msmha_f32)(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
     const bk_tlayer *ls[256];
     size_t bi, rows_att = 0, T = 0, Lmax = 0, i;
     bk_work w;
@@ -459,10 +478,10 @@ int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, fl
                 const size_t y0 = (wi / nx) * wh, x0 = (wi % nx) * ww, s0 = (b * nw + wi) * L;
                 for (a = 0; a < wh; ++a)
                     for (j = 0; j < ww; ++j)
-                        bk_layernorm_row(w.m + (b * HW + (y0 + a) * W + x0 + j) * d, d, blk->ln_g, blk->ln_b,
+                        bk_ln_row(w.m + (b * HW + (y0 + a) * W + x0 + j) * d, d, blk->ln_g, blk->ln_b,
                                          blk->ln_eps, w.n + (s0 + a * ww + j) * d);
                 for (gi = 0; gi < nw; ++gi)
-                    bk_layernorm_row(glob + gi * d, d, blk->ln_g, blk->ln_b, blk->ln_eps, w.n + (s0 + nloc + gi) * d);
+                    bk_ln_row(glob + gi * d, d, blk->ln_g, blk->ln_b, blk->ln_eps, w.n + (s0 + nloc + gi) * d);
             }
         }
         if ((rc = bk_attn_core(l, B * nw, L, &w, p)) != BK_OK) break;
@@ -509,6 +528,7 @@ int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, fl
     return rc;
 }
 
+#ifndef BK_TRUNK_CLONE
 /* ------------------------------------------------------------------ flat description */
 static int bk_tl_floats(int64_t off, size_t len, const float *f, size_t nf, int optional, const float **out) {
     if (off < 0) {
@@ -623,6 +643,8 @@ int bk_msmha_from_table(const int64_t *table, size_t n_table, const float *f, si
     return BK_OK;
 }
 
+#endif
+
 /* ------------------------------------------------------------------ BHViT's MSGDC blocks */
 static int bk_msgdc_valid(const bk_msgdc *g) {
     size_t i;
@@ -642,13 +664,15 @@ static int bk_msgdc_valid(const bk_msgdc *g) {
            g->fc1.gamma && g->fc2.gamma && g->fc1.slope && g->fc2.slope && g->fc1.zeta && g->fc2.zeta;
 }
 
+#ifndef BK_TRUNK_CLONE
 size_t bk_msgdc_tap_floats(const bk_msgdc *blocks, size_t n_blocks, size_t B) {
     size_t i, n = 0;
     for (i = 0; i < n_blocks; ++i) n += B * blocks[i].H * blocks[i].W * (2 * blocks[i].d + blocks[i].fc1.N);
     return n;
 }
+#endif
 
-int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
+int BK_TRUNK_NAME(bk_msgdc_f32)(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
     size_t bi, i, dmax = 0, T, d, H, W, F;
     float *mem, *n, *pad, *y, *tot, *n2, *h, *pool, *o;
     int rc = BK_OK;
@@ -720,6 +744,7 @@ int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, fl
     return rc;
 }
 
+#ifndef BK_TRUNK_CLONE
 int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const uint64_t *w,
                         size_t nw, bk_msgdc *out, size_t max_blocks, size_t *n_blocks) {
     size_t bi, i;
@@ -771,3 +796,39 @@ int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, si
     }
     return BK_OK;
 }
+
+/* ------------------------------------------------------------------ entry points: the build of the resolved path */
+void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y) {
+    bk_ln_row(x, C, g, b, eps, y);
+}
+
+int bk_transformer_f32(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L, float *taps, int path) {
+    const int p = bk_resolve_path(path);
+    if (p < 0) return p;
+#ifdef BK_X86
+    if (p == BK_PATH_AVX512) return bk_transformer_f32_avx512(layers, n_layers, x, B, L, taps, p);
+    if (p == BK_PATH_AVX2) return bk_transformer_f32_avx2(layers, n_layers, x, B, L, taps, p);
+#endif
+    return bk_transformer_f32_portable(layers, n_layers, x, B, L, taps, p);
+}
+
+int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
+    const int p = bk_resolve_path(path);
+    if (p < 0) return p;
+#ifdef BK_X86
+    if (p == BK_PATH_AVX512) return bk_msmha_f32_avx512(blocks, n_blocks, x, B, taps, p);
+    if (p == BK_PATH_AVX2) return bk_msmha_f32_avx2(blocks, n_blocks, x, B, taps, p);
+#endif
+    return bk_msmha_f32_portable(blocks, n_blocks, x, B, taps, p);
+}
+
+int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
+    const int p = bk_resolve_path(path);
+    if (p < 0) return p;
+#ifdef BK_X86
+    if (p == BK_PATH_AVX512) return bk_msgdc_f32_avx512(blocks, n_blocks, x, B, taps, p);
+    if (p == BK_PATH_AVX2) return bk_msgdc_f32_avx2(blocks, n_blocks, x, B, taps, p);
+#endif
+    return bk_msgdc_f32_portable(blocks, n_blocks, x, B, taps, p);
+}
+#endif /* !BK_TRUNK_CLONE */

@@ -35,7 +35,7 @@ static int failures = 0, checks = 0;
     } while (0)
 
 static int test_gemm(int path, int threads, int use_and, int planes) {
-    const size_t M = rnd_in(1, 23), N = rnd_in(1, 45), K = rnd_in(1, 300);
+    const size_t M = rnd_in(1, 41), N = rnd_in(1, 45), K = rnd_in(1, 300);
     const size_t kw = bk_words(K), lda = kw + (rnd() & 1);
     float *x = malloc(sizeof(float) * planes * M * K), *w = malloc(sizeof(float) * N * K);
     float *scale = malloc(sizeof(float) * N), *bias = malloc(sizeof(float) * N), *fo = malloc(sizeof(float) * M * N);
