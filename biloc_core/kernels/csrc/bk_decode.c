@@ -16,52 +16,69 @@
 
 /* out[r ldo + j] += sum_k in[r ldi + k] w_t[k n + j] (r < R, k < K, j < n): each output's sum in input order,
  * accumulated in double (rounded to float once by the caller: closer to the exact sum than any float order, so within
- * torch's own rounding of its GEMM). Tiles of 4 rows x 8 output columns keep their accumulators in registers over
- * the whole sum; each weight is converted once per 4 rows. The same C body is compiled plain and, on x86, for AVX2
- * (the avx2 / avx512 paths; no FMA: -ffp-contract=off keeps every multiply and add separately rounded, so all paths
- * give the same bits). */
+ * torch's own rounding of its GEMM). The same C body is compiled plain and, on x86, for AVX2 (the avx2 path) and
+ * AVX-512 (the avx512 path) with GCC / Clang vector extensions: tiles of 4 rows x (2 vectors of V doubles) and of 1
+ * row x 2V for the remaining rows (the decode's K = 1 has 3 rows per sequence) keep their accumulators in registers
+ * over the whole sum, each weight converted once per tile. No FMA (-ffp-contract=off keeps every multiply and add
+ * separately rounded) and no reassociation: every path gives the same bits as the scalar loop. */
 #if defined(BK_X86) && defined(__GNUC__)
-typedef double bk_v4d __attribute__((vector_size(32)));
-typedef float bk_v4f __attribute__((vector_size(16)));
-static inline __attribute__((always_inline, target("avx2"))) bk_v4d bk_ld4(const float *p) {
-    bk_v4f v;
-    memcpy(&v, p, sizeof(v));
-    return __builtin_convertvector(v, bk_v4d);
-}
-static inline __attribute__((always_inline, target("avx2"))) bk_v4d bk_ld4d(const double *p) {
-    bk_v4d v;
-    memcpy(&v, p, sizeof(v));
-    return v;
-}
-/* 4 rows x 8 columns: 8 vector accumulators in registers over the whole sum (GCC / Clang vector extensions; the
- * same elementwise double multiplies and adds as the scalar loop) */
-#define BK_TILE_4x8                                                                                                   \
+#define BK_DEF_TILES(V, TGT, vd, vf)                                                                                  \
+    typedef double vd __attribute__((vector_size(8 * V)));                                                            \
+    typedef float vf __attribute__((vector_size(4 * V)));                                                             \
+    static inline __attribute__((always_inline, target(TGT))) vd vd##_ldf(const float *p) {                           \
+        vf v;                                                                                                         \
+        memcpy(&v, p, sizeof(v));                                                                                     \
+        return __builtin_convertvector(v, vd);                                                                        \
+    }                                                                                                                 \
+    static inline __attribute__((always_inline, target(TGT))) vd vd##_ldd(const double *p) {                          \
+        vd v;                                                                                                         \
+        memcpy(&v, p, sizeof(v));                                                                                     \
+        return v;                                                                                                     \
+    }
+BK_DEF_TILES(4, "avx2", bk_v4d, bk_v4f)
+BK_DEF_TILES(8, "avx2,avx512f", bk_v8d, bk_v8f)
+/* columns j0 .. j0 + 2V - 1 of rows r0 .. R - 1 (the caller then runs the scalar loop on rows r0 .. R - 1 no more) */
+#define BK_TILES(V, vd)                                                                                               \
     for (; r0 + 4 <= R; r0 += 4) {                                                                                    \
         double *o = out + r0 * ldo + j0;                                                                              \
         const float *i0 = in + r0 * ldi;                                                                              \
-        bk_v4d c00 = bk_ld4d(o), c01 = bk_ld4d(o + 4), c10 = bk_ld4d(o + ldo), c11 = bk_ld4d(o + ldo + 4);            \
-        bk_v4d c20 = bk_ld4d(o + 2 * ldo), c21 = bk_ld4d(o + 2 * ldo + 4), c30 = bk_ld4d(o + 3 * ldo);                \
-        bk_v4d c31 = bk_ld4d(o + 3 * ldo + 4);                                                                        \
+        vd c00 = vd##_ldd(o), c01 = vd##_ldd(o + V), c10 = vd##_ldd(o + ldo), c11 = vd##_ldd(o + ldo + V);            \
+        vd c20 = vd##_ldd(o + 2 * ldo), c21 = vd##_ldd(o + 2 * ldo + V), c30 = vd##_ldd(o + 3 * ldo);                 \
+        vd c31 = vd##_ldd(o + 3 * ldo + V);                                                                           \
         for (k = 0; k < K; ++k) {                                                                                     \
             const float *wr = w_t + k * n + j0;                                                                       \
-            const bk_v4d w0 = bk_ld4(wr), w1 = bk_ld4(wr + 4);                                                        \
+            const vd w0 = vd##_ldf(wr), w1 = vd##_ldf(wr + V);                                                        \
             const double a0 = (double)i0[k], a1 = (double)i0[ldi + k], a2 = (double)i0[2 * ldi + k];                  \
             const double a3 = (double)i0[3 * ldi + k];                                                                \
             c00 += a0 * w0, c01 += a0 * w1, c10 += a1 * w0, c11 += a1 * w1;                                           \
             c20 += a2 * w0, c21 += a2 * w1, c30 += a3 * w0, c31 += a3 * w1;                                           \
         }                                                                                                             \
-        memcpy(o, &c00, 32), memcpy(o + 4, &c01, 32), memcpy(o + ldo, &c10, 32), memcpy(o + ldo + 4, &c11, 32);       \
-        memcpy(o + 2 * ldo, &c20, 32), memcpy(o + 2 * ldo + 4, &c21, 32), memcpy(o + 3 * ldo, &c30, 32);              \
-        memcpy(o + 3 * ldo + 4, &c31, 32);                                                                            \
+        memcpy(o, &c00, 8 * V), memcpy(o + V, &c01, 8 * V), memcpy(o + ldo, &c10, 8 * V);                             \
+        memcpy(o + ldo + V, &c11, 8 * V), memcpy(o + 2 * ldo, &c20, 8 * V), memcpy(o + 2 * ldo + V, &c21, 8 * V);     \
+        memcpy(o + 3 * ldo, &c30, 8 * V), memcpy(o + 3 * ldo + V, &c31, 8 * V);                                       \
+    }                                                                                                                 \
+    for (; r0 < R; ++r0) {                                                                                            \
+        double *o = out + r0 * ldo + j0;                                                                              \
+        const float *i0 = in + r0 * ldi;                                                                              \
+        vd c0 = vd##_ldd(o), c1 = vd##_ldd(o + V);                                                                    \
+        for (k = 0; k < K; ++k) {                                                                                     \
+            const float *wr = w_t + k * n + j0;                                                                       \
+            const double a0 = (double)i0[k];                                                                          \
+            c0 += a0 * vd##_ldf(wr), c1 += a0 * vd##_ldf(wr + V);                                                     \
+        }                                                                                                             \
+        memcpy(o, &c0, 8 * V), memcpy(o + V, &c1, 8 * V);                                                             \
     }
+#define BK_TILE_AVX2 BK_TILES(4, bk_v4d)
+#define BK_TILE_AVX512 BK_TILES(8, bk_v8d)
 #endif
 #define BK_NO_TILE
-#define BK_GEMM_ACC_BODY(TILE)                                                                                        \
+/* column blocks of NB (the tile's width); blocks narrower than NB (the last one) take the scalar loop */
+#define BK_GEMM_ACC_BODY(NB, TILE)                                                                                    \
     size_t j0, k, r0, r, j;                                                                                           \
-    for (j0 = 0; j0 < n; j0 += 8) {                                                                                   \
-        const size_t nb = n - j0 < 8 ? n - j0 : 8;                                                                    \
+    for (j0 = 0; j0 < n; j0 += NB) {                                                                                  \
+        const size_t nb = n - j0 < NB ? n - j0 : NB;                                                                  \
         r0 = 0;                                                                                                       \
-        if (nb == 8) {                                                                                                \
+        if (nb == NB) {                                                                                               \
             TILE                                                                                                      \
         }                                                                                                             \
         for (r = r0; r < R; ++r) {                                                                                    \
@@ -76,21 +93,31 @@ static inline __attribute__((always_inline, target("avx2"))) bk_v4d bk_ld4d(cons
 
 static void bk_gemm_acc_plain(const float *restrict in, size_t R, size_t ldi, size_t K, const float *restrict w_t,
                               size_t n, double *restrict out, size_t ldo) {
-    BK_GEMM_ACC_BODY(BK_NO_TILE)
+    BK_GEMM_ACC_BODY(8, BK_NO_TILE)
 }
 
 #if defined(BK_X86) && defined(__GNUC__)
 __attribute__((target("avx2"))) static void bk_gemm_acc_avx2(const float *restrict in, size_t R, size_t ldi, size_t K,
                                                              const float *restrict w_t, size_t n, double *restrict out,
                                                              size_t ldo) {
-    BK_GEMM_ACC_BODY(BK_TILE_4x8)
+    BK_GEMM_ACC_BODY(8, BK_TILE_AVX2)
+}
+
+__attribute__((target("avx2,avx512f"))) static void bk_gemm_acc_avx512(const float *restrict in, size_t R, size_t ldi,
+                                                                       size_t K, const float *restrict w_t, size_t n,
+                                                                       double *restrict out, size_t ldo) {
+    BK_GEMM_ACC_BODY(16, BK_TILE_AVX512)
 }
 #endif
 
 static void bk_gemm_acc(const float *in, size_t R, size_t ldi, size_t K, const float *w_t, size_t n, double *out,
                         size_t ldo, int path) {
 #if defined(BK_X86) && defined(__GNUC__)
-    if (path == BK_PATH_AVX2 || path == BK_PATH_AVX512) {
+    if (path == BK_PATH_AVX512) {
+        bk_gemm_acc_avx512(in, R, ldi, K, w_t, n, out, ldo);
+        return;
+    }
+    if (path == BK_PATH_AVX2) {
         bk_gemm_acc_avx2(in, R, ldi, K, w_t, n, out, ldo);
         return;
     }

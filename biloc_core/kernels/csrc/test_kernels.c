@@ -863,7 +863,7 @@ static void test_decode(int path) {
     enum { NL = 2 };
     const size_t heads = rnd_in(1, 3), dh = rnd_in(3, 16), d = heads * dh, F = d * rnd_in(1, 2);
     const size_t M = rnd_in(1, 4), N = rnd_in(1, 4), T = M * N, S = rnd_in(1, 4), nf = rnd_in(0, 4);
-    const size_t td = rnd_in(0, 9), feat = rnd_in(0, 20), hid = rnd_in(2, 17);
+    const size_t td = rnd_in(0, 9), feat = rnd_in(0, 20), hid = rnd_in(2, 40);
     static int calls = 0;
     const int pivot = (int)(rnd() & 1), predict_x0 = calls++ & 1; /* both outputs on every path */
     const size_t P = 6 * (2 * nf + 1), in_dim = P + td + feat + (size_t)pivot;
@@ -986,7 +986,7 @@ int main(void) {
         for (trial = 0; trial < 25; ++trial) test_conv(path, trial % 5 == 4 ? 2 : 1);
         test_stream(path);
         for (trial = 0; trial < 12; ++trial) test_transformer(path), test_msmha(path), test_msgdc(path);
-        for (trial = 0; trial < 12; ++trial) test_decode(path);
+        for (trial = 0; trial < 24; ++trial) test_decode(path);
         printf("path %-6s checked\n", bk_path_name(path));
     }
     CHECK(bk_resolve_path(99) == BK_ERR_ARG, "bad path id accepted");
