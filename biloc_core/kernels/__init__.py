@@ -40,7 +40,7 @@ from biloc_core.kernels.packing import (
     unpack_bits,
     words,
 )
-from biloc_core.kernels.peak import STREAM_VARIANTS, stream_variant, stream_xor_popcount
+from biloc_core.kernels.peak import PROFILE_SLOTS, STREAM_VARIANTS, profile, stream_variant, stream_xor_popcount
 from biloc_core.kernels.plans import (
     DEC_FIELDS,
     GC_MAX_DIL,
@@ -61,6 +61,7 @@ __all__ = [
     "GC_MAX_DIL",
     "MS_FIELDS",
     "PATHS",
+    "PROFILE_SLOTS",
     "STREAM_VARIANTS",
     "TL_INT_FIELDS",
     "TL_LIN_FIELDS",
@@ -86,6 +87,7 @@ __all__ = [
     "pack_rows",
     "pack_weight_bits",
     "pack_weights",
+    "profile",
     "qk",
     "resolve_path",
     "rprelu",

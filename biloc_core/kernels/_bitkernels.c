@@ -520,6 +520,34 @@ static PyObject *py_stream_variant(PyObject *self, PyObject *args) {
     return PyLong_FromUnsignedLongLong(r);
 }
 
+/* profile_enable(on): bk_profile_enable; profile_read() -> the BK_PROF_SLOTS seconds (this thread) */
+static PyObject *py_profile_enable(PyObject *self, PyObject *args) {
+    int on;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "p", &on)) return NULL;
+    bk_profile_enable(on);
+    Py_RETURN_NONE;
+}
+
+static PyObject *py_profile_read(PyObject *self, PyObject *noargs) {
+    double v[BK_PROF_SLOTS];
+    PyObject *t;
+    int i;
+    (void)self, (void)noargs;
+    bk_profile_read(v);
+    t = PyTuple_New(BK_PROF_SLOTS);
+    if (!t) return NULL;
+    for (i = 0; i < BK_PROF_SLOTS; ++i) {
+        PyObject *f = PyFloat_FromDouble(v[i]);
+        if (!f) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, f);
+    }
+    return t;
+}
+
 /* transformer(x, B, L, table, f, w, taps, path): bk_transformer_f32 on x (B L, d) float32 in place, the layers given
  * by the flat description of bk_tlayers_from_table (table int64, f float32, w uint64 blobs); taps None or a float32
  * buffer of bk_tlayer_tap_floats values */
@@ -703,6 +731,8 @@ static PyObject *py_decoder_fields(PyObject *self, PyObject *noargs) {
 
 static PyMethodDef bk_methods[] = {
     {"stream_variant", py_stream_variant, METH_VARARGS, "a named XOR + popcount + ADD stream variant"},
+    {"profile_enable", py_profile_enable, METH_VARARGS, "profile_enable(on): start (zeroed) / stop the call profile"},
+    {"profile_read", py_profile_read, METH_NOARGS, "profile_read() -> seconds per profile slot (this thread)"},
     {"path_info", py_path_info, METH_VARARGS, "path_info(path) -> (name, compiled, supported)"},
     {"best_path", py_best_path, METH_NOARGS, "best_path() -> best path id this CPU supports"},
     {"resolve_path", py_resolve_path, METH_VARARGS, "resolve_path(path) -> path id or negative error code"},

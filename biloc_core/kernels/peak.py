@@ -1,7 +1,11 @@
 """Peak-rate probes: the plain XOR + popcount + ADD streams that measure one core's bit-MAC rate
-(``biloc bench kernels``)."""
+(``biloc bench kernels``), and the C core's profile of where its block / decode calls spend their time
+(``biloc bench model``)."""
 
 from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -38,3 +42,25 @@ def stream_variant(variant: str, a: np.ndarray, b: np.ndarray, reps: int) -> int
         return int(_bk.stream_variant(variant, a, b, a.shape[0], int(reps)))
     except RuntimeError:
         return None
+
+
+#: The C core's profile slots (``BK_PROF_*`` in csrc/bitkernels.h), seconds each: the blocks' binary linears (input
+#: packing, XOR GEMM, scale + bias), binary attention products (Q K^T, levels x V, operand packing), binary convs, whole
+#: decoder-trunk calls, whole BHViT stage calls, whole DDIM decode calls (their trunks included).
+PROFILE_SLOTS: tuple[str, ...] = ("binary_linear", "binary_attention", "binary_conv", "trunk", "blocks", "decode")
+
+
+@contextmanager
+def profile() -> Iterator[dict[str, float]]:
+    """Profiles the C block and decode calls of this thread inside the ``with`` block; the yielded dict is filled
+    with the seconds of every :data:`PROFILE_SLOTS` slot when the block exits. Two clock reads per timed part."""
+    out: dict[str, float] = {}
+    _bk.profile_enable(True)
+    try:
+        yield out
+    finally:
+        values = _bk.profile_read()
+        _bk.profile_enable(False)
+        if len(values) != len(PROFILE_SLOTS):
+            raise KernelError(f"profile: the C core has {len(values)} slots, expected {len(PROFILE_SLOTS)}")
+        out.update(zip(PROFILE_SLOTS, values, strict=True))

@@ -307,6 +307,16 @@ enum { BK_DEC_D, BK_DEC_FEAT, BK_DEC_NFREQ, BK_DEC_TDIM, BK_DEC_HID, BK_DEC_PIVO
 int bk_decoder_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const bk_tlayer *layers,
                           size_t n_layers, bk_decoder *out);
 
+/* ---- profile of the block and decode calls (benchmarks) ---- */
+/* Seconds spent in the parts of the calls of the calling thread while enabled (CLOCK_MONOTONIC, two clock reads per
+ * timed part; nothing but one flag test when disabled): BK_PROF_LINEAR the binary linears of the blocks (input
+ * packing, XOR GEMM, scale + bias), BK_PROF_ATTN the binary attention products (Q K^T, levels x V, their operand
+ * packing), BK_PROF_CONV the blocks' binary convs, BK_PROF_TRUNK whole bk_transformer_f32 calls, BK_PROF_BLOCKS whole
+ * bk_msmha_f32 / bk_msgdc_f32 calls, BK_PROF_DECODE whole bk_ddim_decode_f32 calls (which include their trunks). */
+enum { BK_PROF_LINEAR, BK_PROF_ATTN, BK_PROF_CONV, BK_PROF_TRUNK, BK_PROF_BLOCKS, BK_PROF_DECODE, BK_PROF_SLOTS };
+void bk_profile_enable(int on);       /* 1: zero the slots and start accumulating (this thread); 0: stop */
+void bk_profile_read(double *out);    /* the BK_PROF_SLOTS accumulated seconds */
+
 /* ---- peak measurement ---- */
 /* sum over reps of sum_k popcount(a[k] XOR b[k]) (n words) with the path's plain XOR + popcount + ADD stream. */
 uint64_t bk_stream_xor_popcount(const uint64_t *a, const uint64_t *b, size_t n, size_t reps, int path);

@@ -8,18 +8,7 @@
 #include <pthread.h>
 #include <stdlib.h>
 #include <string.h>
-
-#if defined(__GNUC__) || defined(__clang__)
-#define BK_POP64(x) ((uint32_t)__builtin_popcountll(x))
-#else
-static uint32_t bk_pop64_swar(uint64_t x) {
-    x = x - ((x >> 1) & 0x5555555555555555ULL);
-    x = (x & 0x3333333333333333ULL) + ((x >> 2) & 0x3333333333333333ULL);
-    x = (x + (x >> 4)) & 0x0F0F0F0F0F0F0F0FULL;
-    return (uint32_t)((x * 0x0101010101010101ULL) >> 56);
-}
-#define BK_POP64(x) bk_pop64_swar(x)
-#endif
+#include <time.h>
 
 size_t bk_words(size_t nbits) { return (nbits + 63) / 64; }
 size_t bk_panel_words(size_t n, size_t kw) { return (n + BK_NR - 1) / BK_NR * kw * BK_NR; }
@@ -126,6 +115,38 @@ static int bk_ops_for(int path, bk_ops *ops) {
     }
 #endif
     return p;
+}
+
+/* ------------------------------------------------------------------ profile */
+#if defined(__GNUC__) || defined(__clang__)
+#define BK_TLS __thread /* per thread: a benchmark's profile does not see other threads' calls */
+#else
+#define BK_TLS
+#endif
+static BK_TLS int bk_prof_on;
+static BK_TLS double bk_prof_acc[BK_PROF_SLOTS];
+
+void bk_profile_enable(int on) {
+    int i;
+    if (on)
+        for (i = 0; i < BK_PROF_SLOTS; ++i) bk_prof_acc[i] = 0.0;
+    bk_prof_on = on != 0;
+}
+
+void bk_profile_read(double *out) {
+    int i;
+    for (i = 0; i < BK_PROF_SLOTS; ++i) out[i] = bk_prof_acc[i];
+}
+
+double bk_prof_start(void) {
+    struct timespec ts;
+    if (!bk_prof_on || clock_gettime(CLOCK_MONOTONIC, &ts) != 0) return 0.0;
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+void bk_prof_stop(int slot, double t0) {
+    const double t1 = t0 > 0.0 ? bk_prof_start() : 0.0;
+    if (t1 > 0.0 && slot >= 0 && slot < BK_PROF_SLOTS) bk_prof_acc[slot] += t1 - t0;
 }
 
 /* ------------------------------------------------------------------ packing */

@@ -147,8 +147,19 @@ static int bk_decoder_valid(const bk_decoder *dec) {
            dec->ln_b && dec->w_h2_t && dec->b_h2;
 }
 
+static int bk_ddim_decode_run(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
+                              const float *temb, const float *coef, const float *clip, float *taps, int path);
+
 int bk_ddim_decode_f32(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
                        const float *temb, const float *coef, const float *clip, float *taps, int path) {
+    const double t0 = bk_prof_start();
+    const int rc = bk_ddim_decode_run(dec, z, x, M, N, S, temb, coef, clip, taps, path);
+    bk_prof_stop(BK_PROF_DECODE, t0);
+    return rc;
+}
+
+static int bk_ddim_decode_run(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
+                              const float *temb, const float *coef, const float *clip, float *taps, int path) {
     const int p = bk_resolve_path(path);
     size_t T, d, F, P, in_dim, hid, wide, s, r, i, k, f, tap_step;
     float *mem, *h, *u, *y, *eps;

@@ -11,6 +11,19 @@
 #define BK_ARM64 1
 #endif
 
+/* popcount of one 64-bit word (the builtin where GCC / Clang provide it, else SWAR) */
+#if defined(__GNUC__) || defined(__clang__)
+#define BK_POP64(x) ((uint32_t)__builtin_popcountll(x))
+#else
+static inline uint32_t bk_pop64_swar(uint64_t x) {
+    x = x - ((x >> 1) & 0x5555555555555555ULL);
+    x = (x & 0x3333333333333333ULL) + ((x >> 2) & 0x3333333333333333ULL);
+    x = (x + (x >> 4)) & 0x0F0F0F0F0F0F0F0FULL;
+    return (uint32_t)((x * 0x0101010101010101ULL) >> 56);
+}
+#define BK_POP64(x) bk_pop64_swar(x)
+#endif
+
 /* P[r * 8 + c] = sum over planes p and words k of popcount(op(arows[r][p * pstride + k], panel[k * 8 + c])),
  * r < BK_MR, c < BK_NR. arows always holds BK_MR valid pointers (missing rows repeat a valid one). */
 typedef void (*bk_micro_fn)(int op, const uint64_t *const *arows, int planes, size_t pstride, const uint64_t *panel,
@@ -79,6 +92,11 @@ BK_TRUNK_DECLARE(_portable)
 BK_TRUNK_DECLARE(_avx2)
 BK_TRUNK_DECLARE(_avx512)
 #endif
+
+/* Profile (bk_core.c): t0 = bk_prof_start() is 0 when profiling is off; bk_prof_stop(slot, t0) adds the seconds
+ * since t0 to the slot (nothing when t0 is 0). */
+double bk_prof_start(void);
+void bk_prof_stop(int slot, double t0);
 
 /* Token LayerNorm of one row (bk_trunk.c): moments in double, then y = (x * rstd + (-rstd * mean)) * g + b. */
 void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y);

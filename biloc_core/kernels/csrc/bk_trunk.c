@@ -44,8 +44,10 @@ static float bk_select_nonneg(float u, float a) {
 static int bk_block_linear_run(const bk_block_linear *l, const float *x, size_t M, const float *res, size_t P,
                                float *out, int path) {
     size_t i, j, j0;
+    const double t0 = bk_prof_start();
     const int rc = bk_linear_f32(x, M, l->K, (ptrdiff_t)l->K, l->offset, l->w, l->N, BK_OUT_F32, l->scale, l->bias,
                                  NULL, NULL, out, l->N, path, 1);
+    bk_prof_stop(BK_PROF_LINEAR, t0);
     if (rc != BK_OK) return rc;
     if (P == 0 || l->N % P) return BK_ERR_ARG;
     for (i = 0; i < M; ++i) {
@@ -97,17 +99,102 @@ typedef struct {
 } bk_attn_scratch;
 
 /* Binary attention of one layer on qb = q - thr_q, kb, vb (T, d), ctx (T, d) = alpha_h (lev sign(vb)) */
+/* P = softmax(S / sqrt(dh)) per row of the L x L integer block S (max subtracted), then the quantizer's integer
+ * levels, into P (L x L floats) */
+static void bk_attn_levels(const bk_tlayer *l, size_t L, float sq, float alpha, float zp, const int32_t *S, float *P) {
+    size_t i, j;
+    for (i = 0; i < L; ++i) {
+        float *p = P + i * L, mx, sum = 0.0f;
+        for (j = 0; j < L; ++j) p[j] = (float)S[i * L + j] / sq;
+        mx = p[0];
+        for (j = 1; j < L; ++j) mx = p[j] > mx ? p[j] : mx;
+        for (j = 0; j < L; ++j) {
+            p[j] = expf(p[j] - mx);
+            sum = sum + p[j];
+        }
+        for (j = 0; j < L; ++j) {
+            float v = p[j] / sum;
+            float lev;
+            v = l->level_mult * v;
+            v = v / alpha;
+            v = v + zp;
+            lev = nearbyintf(v); /* round half to even (the default rounding mode), as torch.round */
+            lev = lev < 0.0f ? 0.0f : lev;
+            p[j] = lev > (float)l->planes ? (float)l->planes : lev;
+        }
+    }
+}
+
+/* Short sequences (the decoder's 3 frame tokens): the per (sequence, head) GEMMs would be all call overhead, so
+ * Q and K of every token and head are packed by one call each (rows (t, h) of dh bits) and the products are direct
+ * loops: S_ij = dh - 2 popcount(q_i XOR k_j), and AV_ic = sum_j lev_ij sign(v_jc) (lev_ij in {0 .. planes}), the
+ * same integers as the XOR and AND-plane GEMMs. */
+#define BK_ATTN_DIRECT_L 8
+
+static int bk_attention_short(const bk_tlayer *l, size_t B, size_t L, const float *qb, const float *kb,
+                              const float *vb, float *ctx, const bk_attn_scratch *s, int path) {
+    const size_t d = l->d, H = l->heads, dh = l->d / l->heads, kwh = bk_words(dh), rows = B * L * H;
+    const float sq = (float)sqrt((double)dh); /* torch: scores / math.sqrt(dh), the scalar rounded to float32 */
+    uint64_t *qa = (uint64_t *)malloc((2 * rows * kwh + 1) * sizeof(uint64_t)), *ka;
+    int32_t acc[BK_ATTN_DIRECT_L * 1024];
+    size_t b, h, i, j, c, wd, c0;
+    int rc;
+    double t0 = bk_prof_start();
+    if (!qa) return BK_ERR_NOMEM;
+    ka = qa + rows * kwh;
+    rc = bk_pack_rows_f32(qb, rows, dh, (ptrdiff_t)dh, 1, NULL, qa, kwh, path);
+    if (rc == BK_OK) rc = bk_pack_rows_f32(kb, rows, dh, (ptrdiff_t)dh, 1, NULL, ka, kwh, path);
+    bk_prof_stop(BK_PROF_ATTN, t0);
+    for (b = 0; b < B && rc == BK_OK; ++b)
+        for (h = 0; h < H; ++h) {
+            const float alpha = l->level_alpha[h], zp = l->level_zp[h];
+            t0 = bk_prof_start();
+            for (i = 0; i < L; ++i)
+                for (j = 0; j < L; ++j) {
+                    const uint64_t *qr = qa + ((b * L + i) * H + h) * kwh, *kr = ka + ((b * L + j) * H + h) * kwh;
+                    uint32_t pc = 0;
+                    for (wd = 0; wd < kwh; ++wd) pc += BK_POP64(qr[wd] ^ kr[wd]);
+                    s->S[i * L + j] = (int32_t)dh - 2 * (int32_t)pc;
+                }
+            bk_prof_stop(BK_PROF_ATTN, t0);
+            bk_attn_levels(l, L, sq, alpha, zp, s->S, s->P);
+            for (c0 = 0; c0 < dh; c0 += 1024) { /* channel blocks of the accumulator */
+                const size_t nc = dh - c0 < 1024 ? dh - c0 : 1024;
+                t0 = bk_prof_start();
+                for (i = 0; i < L; ++i) {
+                    int32_t *restrict a = acc + i * 1024;
+                    for (c = 0; c < nc; ++c) a[c] = 0;
+                    for (j = 0; j < L; ++j) {
+                        const int32_t lev = (int32_t)s->P[i * L + j];
+                        const float *restrict vr = vb + (b * L + j) * d + h * dh + c0;
+                        for (c = 0; c < nc; ++c) a[c] += vr[c] < 0.0f ? -lev : lev;
+                    }
+                }
+                bk_prof_stop(BK_PROF_ATTN, t0);
+                for (i = 0; i < L; ++i) {
+                    float *restrict o = ctx + (b * L + i) * d + h * dh + c0;
+                    const int32_t *restrict a = acc + i * 1024;
+                    for (c = 0; c < nc; ++c) o[c] = (float)a[c] * alpha;
+                }
+            }
+        }
+    free(qa);
+    return rc;
+}
+
 static int bk_attention(const bk_tlayer *l, size_t B, size_t L, const float *qb, const float *kb, const float *vb,
                         float *ctx, const bk_attn_scratch *s, int path) {
     const size_t d = l->d, dh = l->d / l->heads, kwh = bk_words(dh), kwl = bk_words(L);
     const float sq = (float)sqrt((double)dh); /* torch: scores / math.sqrt(dh), the scalar rounded to float32 */
-    size_t b, h, i, j, c;
+    size_t b, h, i, c;
     int rc;
+    if (L <= BK_ATTN_DIRECT_L) return bk_attention_short(l, B, L, qb, kb, vb, ctx, s, path);
     for (b = 0; b < B; ++b)
         for (h = 0; h < l->heads; ++h) {
             const size_t base = b * L * d + h * dh; /* element (token b L + i, channel h dh + c) at base + i d + c */
             const float alpha = l->level_alpha[h], zp = l->level_zp[h];
             bk_gemm_desc g;
+            double t0 = bk_prof_start();
             /* S = sign(Q) sign(K)^T: Q rows packed, K rows as panels; integer dot products over dh */
             rc = bk_pack_rows_f32(qb + base, L, dh, (ptrdiff_t)d, 1, NULL, s->a, kwh, path);
             if (rc != BK_OK) return rc;
@@ -117,29 +204,11 @@ static int bk_attention(const bk_tlayer *l, size_t B, size_t L, const float *qb,
             g.op = BK_OP_XOR, g.a = s->a, g.M = L, g.lda = kwh, g.planes = 1, g.w = s->wp, g.N = L, g.K = dh;
             g.kw = kwh, g.out_kind = BK_OUT_INT32, g.out = s->S, g.ldo = L;
             rc = bk_gemm(&g, path, 1);
+            bk_prof_stop(BK_PROF_ATTN, t0);
             if (rc != BK_OK) return rc;
-            /* P = softmax(S / sqrt(dh)) per row (max subtracted), then the integer levels of the quantizer */
-            for (i = 0; i < L; ++i) {
-                float *p = s->P + i * L, mx, sum = 0.0f;
-                for (j = 0; j < L; ++j) p[j] = (float)s->S[i * L + j] / sq;
-                mx = p[0];
-                for (j = 1; j < L; ++j) mx = p[j] > mx ? p[j] : mx;
-                for (j = 0; j < L; ++j) {
-                    p[j] = expf(p[j] - mx);
-                    sum = sum + p[j];
-                }
-                for (j = 0; j < L; ++j) {
-                    float v = p[j] / sum;
-                    float lev;
-                    v = l->level_mult * v;
-                    v = v / alpha;
-                    v = v + zp;
-                    lev = nearbyintf(v); /* round half to even (the default rounding mode), as torch.round */
-                    lev = lev < 0.0f ? 0.0f : lev;
-                    p[j] = lev > (float)l->planes ? (float)l->planes : lev;
-                }
-            }
+            bk_attn_levels(l, L, sq, alpha, zp, s->S, s->P);
             /* AV = lev sign(V): levels split into {0,1} planes (rows), V columns (channels) as panels over tokens */
+            t0 = bk_prof_start();
             rc = bk_pack_levels_f32(s->P, L, L, (ptrdiff_t)L, 1, l->planes, s->a, kwl, L * kwl);
             if (rc != BK_OK) return rc;
             rc = bk_pack_panels_f32(vb + base, dh, L, 1, (ptrdiff_t)d, s->wp);
@@ -148,6 +217,7 @@ static int bk_attention(const bk_tlayer *l, size_t B, size_t L, const float *qb,
             g.op = BK_OP_AND, g.a = s->a, g.M = L, g.lda = kwl, g.planes = l->planes, g.plane_stride = L * kwl;
             g.w = s->wp, g.N = dh, g.K = L, g.kw = kwl, g.out_kind = BK_OUT_INT32, g.out = s->AV, g.ldo = dh;
             rc = bk_gemm(&g, path, 1);
+            bk_prof_stop(BK_PROF_ATTN, t0);
             if (rc != BK_OK) return rc;
             for (i = 0; i < L; ++i)
                 for (c = 0; c < dh; ++c) ctx[base + i * d + c] = (float)s->AV[i * dh + c] * alpha;
@@ -714,7 +784,12 @@ int BK_TRUNK_NAME(bk_msgdc_f32)(const bk_msgdc *blocks, size_t n_blocks, float *
             cd.pad_h = dl, cd.pad_w = 0, cd.dil_h = dl, cd.dil_w = dl; /* zero elevation padding: taps count 0 */
             cd.w = g->conv_w[k], cd.Cout = d, cd.out_kind = BK_OUT_F32, cd.scale = g->conv_scale[k];
             cd.bias = g->conv_bias[k], cd.out = y;
-            if ((rc = bk_conv2d(&cd, p, 1)) != BK_OK) break;
+            {
+                const double t0 = bk_prof_start();
+                rc = bk_conv2d(&cd, p, 1);
+                bk_prof_stop(BK_PROF_CONV, t0);
+            }
+            if (rc != BK_OK) break;
             /* total = RPReLU_1(y_1); total = total + RPReLU_k(y_k) */
             for (i = 0; i < T; ++i)
                 for (j = 0; j < d; ++j) {
@@ -802,33 +877,40 @@ void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, 
     bk_ln_row(x, C, g, b, eps, y);
 }
 
+/* BK_TRUNK_DISPATCH(fn, slot, args): fn's build for the resolved path p, timed in the profile slot */
+#ifdef BK_X86
+#define BK_TRUNK_DISPATCH(fn, slot, args)                                                                             \
+    do {                                                                                                              \
+        const double t0 = bk_prof_start();                                                                            \
+        const int rc = p == BK_PATH_AVX512 ? fn##_avx512 args : (p == BK_PATH_AVX2 ? fn##_avx2 args : fn##_portable args); \
+        bk_prof_stop(slot, t0);                                                                                       \
+        return rc;                                                                                                    \
+    } while (0)
+#else
+#define BK_TRUNK_DISPATCH(fn, slot, args)                                                                             \
+    do {                                                                                                              \
+        const double t0 = bk_prof_start();                                                                            \
+        const int rc = fn##_portable args;                                                                            \
+        bk_prof_stop(slot, t0);                                                                                       \
+        return rc;                                                                                                    \
+    } while (0)
+#endif
+
 int bk_transformer_f32(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L, float *taps, int path) {
     const int p = bk_resolve_path(path);
     if (p < 0) return p;
-#ifdef BK_X86
-    if (p == BK_PATH_AVX512) return bk_transformer_f32_avx512(layers, n_layers, x, B, L, taps, p);
-    if (p == BK_PATH_AVX2) return bk_transformer_f32_avx2(layers, n_layers, x, B, L, taps, p);
-#endif
-    return bk_transformer_f32_portable(layers, n_layers, x, B, L, taps, p);
+    BK_TRUNK_DISPATCH(bk_transformer_f32, BK_PROF_TRUNK, (layers, n_layers, x, B, L, taps, p));
 }
 
 int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
     const int p = bk_resolve_path(path);
     if (p < 0) return p;
-#ifdef BK_X86
-    if (p == BK_PATH_AVX512) return bk_msmha_f32_avx512(blocks, n_blocks, x, B, taps, p);
-    if (p == BK_PATH_AVX2) return bk_msmha_f32_avx2(blocks, n_blocks, x, B, taps, p);
-#endif
-    return bk_msmha_f32_portable(blocks, n_blocks, x, B, taps, p);
+    BK_TRUNK_DISPATCH(bk_msmha_f32, BK_PROF_BLOCKS, (blocks, n_blocks, x, B, taps, p));
 }
 
 int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
     const int p = bk_resolve_path(path);
     if (p < 0) return p;
-#ifdef BK_X86
-    if (p == BK_PATH_AVX512) return bk_msgdc_f32_avx512(blocks, n_blocks, x, B, taps, p);
-    if (p == BK_PATH_AVX2) return bk_msgdc_f32_avx2(blocks, n_blocks, x, B, taps, p);
-#endif
-    return bk_msgdc_f32_portable(blocks, n_blocks, x, B, taps, p);
+    BK_TRUNK_DISPATCH(bk_msgdc_f32, BK_PROF_BLOCKS, (blocks, n_blocks, x, B, taps, p));
 }
 #endif /* !BK_TRUNK_CLONE */
