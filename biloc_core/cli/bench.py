@@ -28,6 +28,7 @@ examples:
   biloc bench model --presets biloc --unfused                      # + the deploy runtime before its fusion
   biloc bench model --presets biloc --per-op                       # + the fused runtime without its C blocks
   biloc bench model --presets biloc --per-step                     # + one C trunk call per DDIM step
+  biloc bench model --presets biloc --deploy-only --repeats 20     # the deploy runtime and its per-scan parts only
 """
 
 
@@ -58,6 +59,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--per-step",
         action="store_true",
         help="model: also time the runtime with one C trunk call per DDIM step (not the whole decode as one call)",
+    )
+    parser.add_argument(
+        "--deploy-only",
+        action="store_true",
+        help="model: time only the deploy runtime (no real-valued fp32 / fake-quant rows)",
+    )
+    parser.add_argument(
+        "--no-parts",
+        action="store_true",
+        help="model: skip the per-scan parts (per-path stream peaks, encode, decode at K = 1 / 4 / K, profile)",
     )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
@@ -94,7 +105,10 @@ def _table(res: dict) -> str:
 
 
 def _model_table(res: dict) -> str:
+    from biloc_core.deploy.scan_cost import scan_cost_lines
+
     lines = [
+        f"CPU {res['cpu']}, kernel path {res['kernel_path']}",
         f"latency on one thread, {res['steps']} DDIM steps; paper basis = 3 encodings + decode (K = 1), "
         f"node basis = 1 encoding + decode (K = {res['hypotheses_node']}); {res['repeats']} calls each",
         f"{'preset':<12} {'variant':<15} {'basis':<6} {'p50 ms':>9} {'p99 ms':>9} {'cpu p50 ms':>11} "
@@ -108,7 +122,8 @@ def _model_table(res: dict) -> str:
         )
     for name, s in res["speedups"].items():
         v = s["deploy_vs_fake_quant_paper_basis"]
-        lines.append(f"{name}: deploy vs fake-quant (paper basis, p50) {v:.2f}x")
+        if v is not None:
+            lines.append(f"{name}: deploy vs fake-quant (paper basis, p50) {v:.2f}x")
         for variant in ("unfused", "per-op", "per-step"):
             other = s.get(f"deploy_vs_{variant.replace('-', '_')}_paper_basis")
             if other is not None:
@@ -118,6 +133,8 @@ def _model_table(res: dict) -> str:
         lines.append(f"{name} deploy, paper basis parts (p50 ms): {parts}")
         cpu = ", ".join(f"{k} {v:.2f}" for k, v in b.get("parts_cpu_ms", {}).items())
         lines.append(f"{name} deploy, paper basis per window (mean CPU ms): {cpu}")
+    for name, sc in res.get("scan_cost", {}).items():
+        lines += [f"{name} deploy: {line}" for line in scan_cost_lines(sc)]
     t5 = res["paper_table5_ms"]
     lines.append(f"paper Table 5 (RTX 5090): real DiffLoc {t5['diffloc']} ms, 1-bit {t5['binary']} ms")
     return "\n".join(lines)
@@ -139,6 +156,8 @@ def run(args: argparse.Namespace) -> int:
             unfused=args.unfused,
             per_op=args.per_op,
             per_step=args.per_step,
+            deploy_only=args.deploy_only,
+            parts=not args.no_parts,
         )
         print(json.dumps(mres, indent=2) if args.json else _model_table(mres))
         return 0

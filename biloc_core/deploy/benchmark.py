@@ -18,7 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from biloc_core import kernels as K
 from biloc_core.deploy import binary_mac_share, to_deploy
+from biloc_core.deploy.scan_cost import cpu_model, scan_cost
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.registry import build_model, get_config
 
@@ -148,6 +150,8 @@ def run_model_benchmark(
     unfused: bool = False,
     per_op: bool = False,
     per_step: bool = False,
+    deploy_only: bool = False,
+    parts: bool = True,
 ) -> dict[str, Any]:
     """p50 / p99 latency of ``real_preset`` in fp32 and of each student preset as fake-quant and deploy runtime.
 
@@ -158,24 +162,31 @@ def run_model_benchmark(
     call each (``to_deploy(trunk=False)``). ``per_step=True`` adds "deploy-per-step": the decoder trunk as one C
     call per DDIM step and the rest of each step in torch, instead of the whole decode as one C call
     (``to_deploy(decode=False)``, the previous runtime). ``breakdown`` holds, per student, the deploy runtime's
-    paper basis split into its three encodings and its decode (p50 of separate timings).
+    paper basis split into its three encodings and its decode (p50 of separate timings). ``deploy_only=True`` skips
+    the real-valued fp32 and the fake-quant rows. ``parts=True`` adds ``scan_cost``: per student and per SIMD dispatch
+    path, :func:`~biloc_core.deploy.scan_cost.scan_cost` (the path's stream peak, one encoding, decodes at K = 1, 4 and
+    ``k`` with their binary / real-valued parts, both bases).
     """
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     rows: list[dict[str, Any]] = []
     breakdown: dict[str, dict[str, Any]] = {}
+    scan: dict[str, dict[str, Any]] = {}
     try:
         with torch.inference_mode():  # as the node runs inference: no autograd bookkeeping, for every variant
             torch.manual_seed(0)
-            real = build_model(get_config(real_preset)).eval()
-            for basis, fn in _bases(real, steps, k).items():
-                rows.append({"preset": real_preset, "variant": "fp32", "basis": basis, **_latency(fn, repeats)})
-            del real
+            if not deploy_only:
+                real = build_model(get_config(real_preset)).eval()
+                for basis, fn in _bases(real, steps, k).items():
+                    rows.append({"preset": real_preset, "variant": "fp32", "basis": basis, **_latency(fn, repeats)})
+                del real
             for name in presets:
                 student = build_model(get_config(name)).eval()
                 deploy = to_deploy(student)
                 in_c, in_torch = binary_mac_share(deploy, _bases(deploy, 1, 1)["paper"])
-                variants: list[tuple[str, Localizer]] = [("fake-quant", student), ("deploy", deploy)]
+                variants: list[tuple[str, Localizer]] = [("deploy", deploy)]
+                if not deploy_only:
+                    variants.insert(0, ("fake-quant", student))
                 if unfused:
                     variants.append(("deploy-unfused", to_deploy(student, fuse=False)))
                 if per_op:
@@ -190,6 +201,8 @@ def run_model_benchmark(
                         rows.append(row)
                 breakdown[name] = _breakdown(deploy, steps, repeats)
                 breakdown[name]["parts_cpu_ms"] = _part_cpu_ms(deploy, steps, repeats)  # type: ignore[assignment]
+                if parts:
+                    scan[name] = scan_cost(deploy, steps=steps, ks=tuple(sorted({1, 4, k})), node_k=k, repeats=repeats)
     finally:
         torch.set_num_threads(before)
 
@@ -216,4 +229,7 @@ def run_model_benchmark(
         "rows": rows,
         "speedups": speedups,
         "breakdown": breakdown,
+        "scan_cost": scan,
+        "cpu": cpu_model(),
+        "kernel_path": K.resolve_path(None),
     }

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import math
 import os
+import platform
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,6 +35,23 @@ from biloc_core.window_rule import WINDOW
 
 #: The stream variant that a path's GEMM micro-kernel runs (``bk_stream_variant``): its peak is the path's bar.
 PATH_STREAM = {"scalar": "portable", "avx2": "avx2+popcnt", "avx512": "avx512-vpopcntq", "neon": "neon-cnt"}
+
+
+def cpu_model() -> str:
+    """This CPU as timings should name it: the model name with its family / model numbers (Linux /proc/cpuinfo),
+    else :func:`platform.processor`."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    info: dict[str, str] = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        info.setdefault(key.strip(), value.strip())
+    name = info.get("model name") or platform.processor() or platform.machine()
+    if "cpu family" in info and "model" in info:
+        name += f" (family {info['cpu family']} model {info['model']})"
+    return name
 
 
 def _percentiles(ms: list[float], cpu: list[float]) -> dict[str, float]:
@@ -160,7 +179,14 @@ def scan_cost(
     cached = torch.zeros(1, WINDOW, model.feature_dim)
     before = torch.get_num_threads()
     torch.set_num_threads(1)
-    out: dict[str, Any] = {"steps": steps, "window": WINDOW, "node_k": node_k, "repeats": repeats, "paths": {}}
+    out: dict[str, Any] = {
+        "cpu": cpu_model(),
+        "steps": steps,
+        "window": WINDOW,
+        "node_k": node_k,
+        "repeats": repeats,
+        "paths": {},
+    }
     try:
         with torch.inference_mode():
 
@@ -205,8 +231,9 @@ def scan_cost(
 def scan_cost_lines(res: dict[str, Any]) -> list[str]:
     """Text rows of :func:`scan_cost`'s result (``biloc bench model``'s table)."""
     lines = [
-        f"per-scan parts ({res['steps']} DDIM steps, window {res['window']}, {res['repeats']} calls each; "
-        f"node basis K = {res['node_k']}; p50 wall ms, C parts = mean CPU ms per call from the core's profile)"
+        f"per-scan parts on {res['cpu']} ({res['steps']} DDIM steps, window {res['window']}, "
+        f"{res['repeats']} calls each; node basis K = {res['node_k']}; p50 wall ms, C parts = mean CPU ms per call "
+        "from the core's profile)"
     ]
     for path, row in res["paths"].items():
         s = row["stream"]

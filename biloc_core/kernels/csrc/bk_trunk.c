@@ -127,59 +127,65 @@ static void bk_attn_levels(const bk_tlayer *l, size_t L, float sq, float alpha, 
 
 /* Short sequences (the decoder's 3 frame tokens): the per (sequence, head) GEMMs would be all call overhead, so
  * Q and K of every token and head are packed by one call each (rows (t, h) of dh bits) and the products are direct
- * loops: S_ij = dh - 2 popcount(q_i XOR k_j), and AV_ic = sum_j lev_ij sign(v_jc) (lev_ij in {0 .. planes}), the
- * same integers as the XOR and AND-plane GEMMs. */
+ * loops over all sequences and heads at once: S_ij = dh - 2 popcount(q_i XOR k_j), then the levels of every block,
+ * then AV_ic = sum_j lev_ij sign(v_jc) (lev_ij in {0 .. planes}): the same integers as the XOR and AND-plane GEMMs. */
 #define BK_ATTN_DIRECT_L 8
 
 static int bk_attention_short(const bk_tlayer *l, size_t B, size_t L, const float *qb, const float *kb,
-                              const float *vb, float *ctx, const bk_attn_scratch *s, int path) {
+                              const float *vb, float *ctx, int path) {
     const size_t d = l->d, H = l->heads, dh = l->d / l->heads, kwh = bk_words(dh), rows = B * L * H;
+    const size_t blocks = B * H, LL = L * L;
     const float sq = (float)sqrt((double)dh); /* torch: scores / math.sqrt(dh), the scalar rounded to float32 */
-    uint64_t *qa = (uint64_t *)malloc((2 * rows * kwh + 1) * sizeof(uint64_t)), *ka;
-    int32_t acc[BK_ATTN_DIRECT_L * 1024];
-    size_t b, h, i, j, c, wd, c0;
+    const size_t bytes = 2 * rows * kwh * sizeof(uint64_t) + blocks * LL * (sizeof(int32_t) + sizeof(float)) +
+                         L * dh * sizeof(int32_t) + 8;
+    uint64_t *qa = (uint64_t *)malloc(bytes);
+    uint64_t *ka;
+    int32_t *S, *acc;
+    float *P;
+    size_t b, h, i, j, c, wd;
     int rc;
     double t0 = bk_prof_start();
     if (!qa) return BK_ERR_NOMEM;
-    ka = qa + rows * kwh;
+    ka = qa + rows * kwh, S = (int32_t *)(ka + rows * kwh), P = (float *)(S + blocks * LL);
+    acc = (int32_t *)(P + blocks * LL);
     rc = bk_pack_rows_f32(qb, rows, dh, (ptrdiff_t)dh, 1, NULL, qa, kwh, path);
     if (rc == BK_OK) rc = bk_pack_rows_f32(kb, rows, dh, (ptrdiff_t)dh, 1, NULL, ka, kwh, path);
-    bk_prof_stop(BK_PROF_ATTN, t0);
-    for (b = 0; b < B && rc == BK_OK; ++b)
-        for (h = 0; h < H; ++h) {
-            const float alpha = l->level_alpha[h], zp = l->level_zp[h];
-            t0 = bk_prof_start();
+    if (rc != BK_OK) {
+        free(qa);
+        return rc;
+    }
+    for (b = 0; b < B; ++b)
+        for (h = 0; h < H; ++h)
             for (i = 0; i < L; ++i)
                 for (j = 0; j < L; ++j) {
                     const uint64_t *qr = qa + ((b * L + i) * H + h) * kwh, *kr = ka + ((b * L + j) * H + h) * kwh;
                     uint32_t pc = 0;
                     for (wd = 0; wd < kwh; ++wd) pc += BK_POP64(qr[wd] ^ kr[wd]);
-                    s->S[i * L + j] = (int32_t)dh - 2 * (int32_t)pc;
+                    S[(b * H + h) * LL + i * L + j] = (int32_t)dh - 2 * (int32_t)pc;
                 }
-            bk_prof_stop(BK_PROF_ATTN, t0);
-            bk_attn_levels(l, L, sq, alpha, zp, s->S, s->P);
-            for (c0 = 0; c0 < dh; c0 += 1024) { /* channel blocks of the accumulator */
-                const size_t nc = dh - c0 < 1024 ? dh - c0 : 1024;
-                t0 = bk_prof_start();
-                for (i = 0; i < L; ++i) {
-                    int32_t *restrict a = acc + i * 1024;
-                    for (c = 0; c < nc; ++c) a[c] = 0;
-                    for (j = 0; j < L; ++j) {
-                        const int32_t lev = (int32_t)s->P[i * L + j];
-                        const float *restrict vr = vb + (b * L + j) * d + h * dh + c0;
-                        for (c = 0; c < nc; ++c) a[c] += vr[c] < 0.0f ? -lev : lev;
-                    }
+    bk_prof_stop(BK_PROF_ATTN, t0);
+    for (b = 0; b < B; ++b)
+        for (h = 0; h < H; ++h)
+            bk_attn_levels(l, L, sq, l->level_alpha[h], l->level_zp[h], S + (b * H + h) * LL, P + (b * H + h) * LL);
+    t0 = bk_prof_start();
+    for (b = 0; b < B; ++b)
+        for (h = 0; h < H; ++h) {
+            const float alpha = l->level_alpha[h], *lev = P + (b * H + h) * LL;
+            for (i = 0; i < L; ++i) {
+                int32_t *restrict a = acc + i * dh;
+                float *restrict o = ctx + (b * L + i) * d + h * dh;
+                for (c = 0; c < dh; ++c) a[c] = 0;
+                for (j = 0; j < L; ++j) {
+                    const int32_t q = (int32_t)lev[i * L + j];
+                    const float *restrict vr = vb + (b * L + j) * d + h * dh;
+                    for (c = 0; c < dh; ++c) a[c] += vr[c] < 0.0f ? -q : q;
                 }
-                bk_prof_stop(BK_PROF_ATTN, t0);
-                for (i = 0; i < L; ++i) {
-                    float *restrict o = ctx + (b * L + i) * d + h * dh + c0;
-                    const int32_t *restrict a = acc + i * 1024;
-                    for (c = 0; c < nc; ++c) o[c] = (float)a[c] * alpha;
-                }
+                for (c = 0; c < dh; ++c) o[c] = (float)a[c] * alpha;
             }
         }
+    bk_prof_stop(BK_PROF_ATTN, t0);
     free(qa);
-    return rc;
+    return BK_OK;
 }
 
 static int bk_attention(const bk_tlayer *l, size_t B, size_t L, const float *qb, const float *kb, const float *vb,
@@ -188,7 +194,7 @@ static int bk_attention(const bk_tlayer *l, size_t B, size_t L, const float *qb,
     const float sq = (float)sqrt((double)dh); /* torch: scores / math.sqrt(dh), the scalar rounded to float32 */
     size_t b, h, i, c;
     int rc;
-    if (L <= BK_ATTN_DIRECT_L) return bk_attention_short(l, B, L, qb, kb, vb, ctx, s, path);
+    if (L <= BK_ATTN_DIRECT_L) return bk_attention_short(l, B, L, qb, kb, vb, ctx, path);
     for (b = 0; b < B; ++b)
         for (h = 0; h < l->heads; ++h) {
             const size_t base = b * L * d + h * dh; /* element (token b L + i, channel h dh + c) at base + i d + c */
@@ -882,7 +888,8 @@ void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, 
 #define BK_TRUNK_DISPATCH(fn, slot, args)                                                                             \
     do {                                                                                                              \
         const double t0 = bk_prof_start();                                                                            \
-        const int rc = p == BK_PATH_AVX512 ? fn##_avx512 args : (p == BK_PATH_AVX2 ? fn##_avx2 args : fn##_portable args); \
+        const int rc =                                                                                                \
+            p == BK_PATH_AVX512 ? fn##_avx512 args : (p == BK_PATH_AVX2 ? fn##_avx2 args : fn##_portable args);     \
         bk_prof_stop(slot, t0);                                                                                       \
         return rc;                                                                                                    \
     } while (0)
