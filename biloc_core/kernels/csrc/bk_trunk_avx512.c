@@ -1,5 +1,6 @@
 /* bk_trunk_avx512.c - bk_trunk.c's compute functions compiled for the avx512 path (target avx2,avx512f), so that
- * their elementwise loops vectorise at its width. Same source, same operation order: the same bits as the portable build. */
+ * their elementwise loops vectorise at its width. Same source, same operation order: the same bits as the portable
+ * build. */
 #include "bk_internal.h"
 
 #include <math.h>
