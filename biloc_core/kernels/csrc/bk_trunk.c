@@ -351,13 +351,23 @@ static int bk_mlp_core(const bk_block_linear *fc1, const bk_block_linear *fc2, c
     size_t i, j, u;
     int rc;
     if ((rc = bk_block_linear_run(fc1, n, T, n, d, h, p)) != BK_OK) return rc;
-    for (i = 0; i < T; ++i)
-        for (j = 0; j < d; ++j) {
-            const float *hr = h + i * F + j * r;
-            float sum = hr[0];
-            for (u = 1; u < r; ++u) sum = sum + hr[u];
-            pool[i * d + j] = sum / (float)r;
+    /* pool[i, j] = (((h[i, j r] + h[i, j r + 1]) + ...) + h[i, j r + r - 1]) / r; the models' ratios 2, 4 and 8 with
+     * a constant stride, so that the loop over j vectorises (the same sums in the same order) */
+#define BK_POOL_RATIO(R)                                                                                              \
+    for (i = 0; i < T; ++i)                                                                                           \
+        for (j = 0; j < d; ++j) {                                                                                     \
+            const float *hr = h + i * F + j * (R);                                                                    \
+            float sum = hr[0];                                                                                        \
+            for (u = 1; u < (R); ++u) sum = sum + hr[u];                                                              \
+            pool[i * d + j] = sum / (float)(R);                                                                       \
         }
+    switch (r) {
+    case 2: BK_POOL_RATIO(2) break;
+    case 4: BK_POOL_RATIO(4) break;
+    case 8: BK_POOL_RATIO(8) break;
+    default: BK_POOL_RATIO(r) break;
+    }
+#undef BK_POOL_RATIO
     if ((rc = bk_block_linear_run(fc2, h, T, pool, d, o, p)) != BK_OK) return rc;
     bk_layerscale(o, T, d, ls_s, ls_m);
     return BK_OK;

@@ -568,7 +568,8 @@ static void test_msmha(int path) {
 
 static void test_transformer(int path) {
     enum { NL = 2 };
-    const size_t heads = rnd_in(1, 4), dh = rnd_in(3, 70), d = heads * dh, F = d * rnd_in(1, 3);
+    static const size_t ratios[5] = {1, 2, 3, 4, 8}; /* MLP width / d: the pooled ratios 2, 4, 8 have own loops */
+    const size_t heads = rnd_in(1, 4), dh = rnd_in(3, 70), d = heads * dh, F = d * ratios[rnd() % 5];
     const size_t B = rnd_in(1, 3), L = rnd_in(1, 12), T = B * L;
     const int two_bit = (int)(rnd() & 1), with_ls = (int)(rnd() & 1);
     bk_tlayer layers[NL];
