@@ -69,7 +69,37 @@ BK_DEF_TILES(8, "avx2,avx512f", bk_v8d, bk_v8f)
         memcpy(o, &c0, 8 * V), memcpy(o + V, &c1, 8 * V);                                                             \
     }
 #define BK_TILE_AVX2 BK_TILES(4, bk_v4d)
-#define BK_TILE_AVX512 BK_TILES(8, bk_v8d)
+/* AVX-512: nr (1 .. 8, a constant where inlined) rows x 16 columns, 2 nr accumulators of 8 doubles (<= 16 of the 32
+ * vector registers), so that each weight vector is converted once per 8 rows */
+static inline __attribute__((always_inline, target("avx2,avx512f"))) void
+bk_tile_avx512(const int nr, const float *restrict in, size_t ldi, size_t K, const float *restrict w_t, size_t n,
+               double *restrict o, size_t ldo) {
+    bk_v8d c0[8], c1[8];
+    size_t k;
+    int r;
+    for (r = 0; r < nr; ++r) c0[r] = bk_v8d_ldd(o + (size_t)r * ldo), c1[r] = bk_v8d_ldd(o + (size_t)r * ldo + 8);
+    for (k = 0; k < K; ++k) {
+        const bk_v8d w0 = bk_v8d_ldf(w_t + k * n), w1 = bk_v8d_ldf(w_t + k * n + 8);
+        for (r = 0; r < nr; ++r) {
+            const double a = (double)in[(size_t)r * ldi + k];
+            c0[r] += a * w0, c1[r] += a * w1;
+        }
+    }
+    for (r = 0; r < nr; ++r) memcpy(o + (size_t)r * ldo, &c0[r], 64), memcpy(o + (size_t)r * ldo + 8, &c1[r], 64);
+}
+#define BK_TILE_AVX512_CASE(n)                                                                                        \
+    case n: bk_tile_avx512(n, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo); break
+#define BK_TILE_AVX512                                                                                                \
+    {                                                                                                                 \
+        const size_t n_ = n;                                                                                          \
+        for (; r0 + 8 <= R; r0 += 8) bk_tile_avx512(8, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo); \
+        switch (R - r0) {                                                                                             \
+            BK_TILE_AVX512_CASE(1); BK_TILE_AVX512_CASE(2); BK_TILE_AVX512_CASE(3); BK_TILE_AVX512_CASE(4);           \
+            BK_TILE_AVX512_CASE(5); BK_TILE_AVX512_CASE(6); BK_TILE_AVX512_CASE(7);                                   \
+        default: break;                                                                                               \
+        }                                                                                                             \
+        r0 = R;                                                                                                       \
+    }
 #endif
 #define BK_NO_TILE
 /* column blocks of NB (the tile's width); blocks narrower than NB (the last one) take the scalar loop */

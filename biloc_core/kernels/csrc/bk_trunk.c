@@ -315,12 +315,11 @@ static int bk_attn_core(const bk_tlayer *l, size_t Bs, size_t L, bk_work *w, int
         const float *restrict q = w->q, *restrict k = w->k, *restrict v = w->v;
         const float *restrict tq = l->thr_q, *restrict tk = l->thr_k, *restrict tv = l->thr_v;
         float *restrict qb = w->qb, *restrict kb = w->kb, *restrict vb = w->vb;
-        for (i = 0; i < R; ++i)
-            for (j = 0; j < d; ++j) {
-                qb[i * d + j] = q[i * d + j] - tq[j];
-                kb[i * d + j] = k[i * d + j] - tk[j];
-                vb[i * d + j] = v[i * d + j] - tv[j];
-            }
+        for (i = 0; i < R * d; i += d) { /* one loop per array: each vectorises */
+            for (j = 0; j < d; ++j) qb[i + j] = q[i + j] - tq[j];
+            for (j = 0; j < d; ++j) kb[i + j] = k[i + j] - tk[j];
+            for (j = 0; j < d; ++j) vb[i + j] = v[i + j] - tv[j];
+        }
     }
     if ((rc = bk_attention(l, Bs, L, w->qb, w->kb, w->vb, w->c, &w->s, p)) != BK_OK) return rc;
     {
