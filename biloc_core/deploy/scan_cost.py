@@ -79,15 +79,18 @@ def _profiled(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
     """Mean CPU ms per call of every C profile slot over ``repeats`` calls (after the warm-up of :func:`_latency`).
 
     The core's profile clock is wall time (two cheap reads per part); on a shared core a part's wall time includes the
-    time this process waited for the core, so each slot is scaled by the loop's process-CPU / wall ratio (waiting is
-    spread over the parts in proportion to their wall time)."""
-    with K.profile() as prof:
-        t0, c0 = time.perf_counter(), time.process_time()
-        for _ in range(repeats):
+    time this process waited for the core, so each call's slots are scaled by that call's process-CPU / wall ratio
+    (its waiting spread over its parts in proportion to their wall time)."""
+    acc = dict.fromkeys(K.PROFILE_SLOTS, 0.0)
+    for _ in range(repeats):
+        with K.profile() as prof:
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    share = min(cpu / wall, 1.0) if wall > 0 else 1.0
-    return {slot: 1e3 * s * share / repeats for slot, s in prof.items()}
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        share = min(cpu / wall, 1.0) if wall > 0 else 1.0
+        for slot, sec in prof.items():
+            acc[slot] += sec * share
+    return {slot: 1e3 * sec / repeats for slot, sec in acc.items()}
 
 
 def stream_peak(path: str, runs: int = 7, min_s: float = 0.02) -> dict[str, Any]:
