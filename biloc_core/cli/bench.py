@@ -2,7 +2,9 @@
 
 `biloc bench model` reports p50 / p99 latency on one thread (BiLoc Table 5 style) of the real-valued preset in fp32
 and of each student preset as torch fake-quant and as the packed deploy runtime (binary layers in the C kernels), on
-the paper's basis (three encodings + 10 DDIM steps, K = 1) and the node's (one encoding per scan + 10 steps, K).
+the paper's basis (three encodings + 10 DDIM steps, K = 1) and the node's (one encoding per scan + 10 steps, K), and
+the per-scan parts per SIMD dispatch path (``biloc_core.deploy.scan_cost``: the path's own stream peak, one encoding,
+decodes at K = 1, 4 and K split into binary layers and real-valued work by the C core's profile).
 
 `biloc bench kernels` takes every binary layer (``binary = True`` modules: binary linear, grouped/dilated conv, Q K^T,
 quantised attention x V) that one frame's encoding and one DDIM decode (K = 1) of the preset run, times each shape as
