@@ -27,7 +27,7 @@ def test_shapes_cover_every_binary_mac_of_a_frame_and_a_decode_step() -> None:
 
 
 def test_cli_json_report_adds_up(capsys: pytest.CaptureFixture[str]) -> None:
-    argv = ["bench", "kernels", "--preset", PRESET, "--steps", "1", "--repeats", "1", "--min-time", "0", "--json"]
+    argv = ["bench", "kernels", "--preset", PRESET, "--steps", "1", "--repeats", "1", "--min-time", "0.001", "--json"]
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["preset"] == PRESET and res["ddim_steps"] == 1 and len(res["layers"]) > 10
