@@ -30,25 +30,27 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from biloc_core.consistency import chi2_cdf, nees
 from biloc_core.data.cache import CacheSettings, FrameCache, build_cache, frame_poses
 from biloc_core.data.windows import window_indices
 from biloc_core.devices import resolve_device
 from biloc_core.diffusion import x0_bounds
 from biloc_core.errors import ConfigError
 from biloc_core.geometry import (
+    compose,
     euler_from_quat,
+    invert,
     pose_errors,
     quat_mean,
-    rotation_error_deg,
-    translation_error_m,
 )
-from biloc_core.inference import decode_windows, encode_frames, load_localizer
-from biloc_core.retrieval import ScanContextConfig, ScanContextIndex
+from biloc_core.inference import decode_windows, encode_frames, hypothesis_stats, load_localizer, pose_error_vector
+from biloc_core.retrieval import ScanContextConfig, ScanContextIndex, points_from_range_image, scan_context
 
 #: chi-square CDF at 1 and 4 (1- and 2-sigma) for 3 and 2 degrees of freedom
-CHI2_3DOF = (0.198748, 0.738536)
-CHI2_2DOF = (1.0 - math.exp(-0.5), 1.0 - math.exp(-2.0))
+CHI2_3DOF = (chi2_cdf(1.0, 3), chi2_cdf(4.0, 3))
+CHI2_2DOF = (chi2_cdf(1.0, 2), chi2_cdf(4.0, 2))
 STAT_KEYS = ("mean_t_m", "mean_r_deg", "median_t_m", "median_r_deg")
+PERIOD_TOLERANCE = 0.1  # relative difference of a recording's scan period from the model's that is reported
 
 
 # --- per-frame predictions ------------------------------------------------------------------------------------
@@ -125,8 +127,7 @@ class Predictions:
 
     def save_csv(self, path: str | os.PathLike) -> None:
         """One row per frame: stamp, ground truth, K=1 prediction, errors (and the K-mean when K > 1)."""
-        t_err = translation_error_m(self.t_pred, self.t_gt)
-        r_err = rotation_error_deg(self.q_pred, self.q_gt)
+        t_err, r_err = known_pose_errors(self.t_pred, self.q_pred, self.t_gt, self.q_gt)
         cols = ["frame", "stamp_ns", "tx", "ty", "tz", "qw", "qx", "qy", "qz"]
         cols += ["tx_hat", "ty_hat", "tz_hat", "qw_hat", "qx_hat", "qy_hat", "qz_hat", "err_t_m", "err_r_deg"]
         if self.seen is not None:
@@ -149,6 +150,19 @@ class Predictions:
 
 
 # --- errors and summaries -------------------------------------------------------------------------------------
+
+
+def known_pose_errors(
+    t_hat: np.ndarray, q_hat: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~biloc_core.geometry.pose_errors` (m, deg) of (N, 3) / (N, 4) poses where the truth is known (finite),
+    NaN where it is not (``biloc localize`` on frames without ground truth)."""
+    t_gt, q_gt = np.asarray(t_gt, np.float64), np.asarray(q_gt, np.float64)
+    ok = np.isfinite(t_gt).all(axis=-1) & np.isfinite(q_gt).all(axis=-1)
+    t_err, r_err = np.full(ok.shape, np.nan), np.full(ok.shape, np.nan)
+    if ok.any():
+        t_err[ok], r_err[ok] = pose_errors(np.asarray(t_hat)[ok], np.asarray(q_hat)[ok], t_gt[ok], q_gt[ok])
+    return t_err, r_err
 
 
 def summarize(t_err: np.ndarray, r_err: np.ndarray) -> dict[str, float]:
@@ -230,12 +244,6 @@ def mean_pose(t_train: np.ndarray, q_train: np.ndarray) -> tuple[np.ndarray, np.
 # --- calibration ------------------------------------------------------------------------------------------------
 
 
-def _nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """err (N, d), cov (N, d, d) -> NEES e^T Sigma^-1 e (N,)."""
-    sol = np.linalg.solve(cov, err[..., None])[..., 0]
-    return np.einsum("ni,ni->n", err, sol)
-
-
 def calibration(t_hyp: np.ndarray, q_hyp: np.ndarray, t_gt: np.ndarray, q_gt: np.ndarray) -> dict[str, float]:
     """Calibration of the K-hypothesis covariance (K >= 2) against the K-mean's error (see the module docstring).
 
@@ -243,17 +251,15 @@ def calibration(t_hyp: np.ndarray, q_hyp: np.ndarray, t_gt: np.ndarray, q_gt: np
     sample covariance plus its floor, rotations about the map's fixed axes), the error that of
     :func:`biloc_core.inference.pose_error_vector`.
     """
-    from biloc_core.inference.hypotheses import hypothesis_stats, pose_error_vector
-
     t_hyp = np.asarray(t_hyp, np.float64)
     k = t_hyp.shape[1]
     if k < 2:
         raise ConfigError(f"calibration needs K >= 2 hypotheses per frame; found K = {k}")
     t_mean, q_mean, cov = hypothesis_stats(t_hyp, q_hyp)
     err = pose_error_vector(t_mean, q_mean, t_gt, q_gt)
-    nees_t = _nees(err[:, :3], cov[:, :3, :3])
-    nees_xy = _nees(err[:, :2], cov[:, :2, :2])
-    nees_r = _nees(err[:, 3:], cov[:, 3:, 3:])
+    nees_t = nees(err[:, :3], cov[:, :3, :3])[0]
+    nees_xy = nees(err[:, :2], cov[:, :2, :2])[0]
+    nees_r = nees(err[:, 3:], cov[:, 3:, 3:])[0]
     return {
         "k": int(k),
         "mean_nees_t": float(np.mean(nees_t)),
@@ -465,7 +471,12 @@ def evaluate_model(
 
     preds: list[Predictions] = []
     for b, part in enumerate(cache.bags):
-        windows, _ = window_indices(cache, [b])
+        if abs(part.scan_period_s - info.scan_period_s) > PERIOD_TOLERANCE * info.scan_period_s:
+            say(
+                f"{part.name}: scan period {part.scan_period_s:.3f} s, the model's is {info.scan_period_s:.3f} s: "
+                "windows pick frames by the model's period, so they hold other frames than in training"
+            )
+        windows, _ = window_indices(cache, [b], period_s=info.scan_period_s)
         if windows.shape[0] == 0:
             continue
         say(f"{part.name}: encoding {len(part)} frames, decoding {windows.shape[0]} windows (K={k}, {steps} steps)")
@@ -564,8 +575,6 @@ def evaluate_model(
 
 
 def _sc_of(image_mask: tuple[np.ndarray, np.ndarray], proj: object, cfg: object) -> np.ndarray:
-    from biloc_core.retrieval import points_from_range_image, scan_context
-
     img, mask = image_mask
     return scan_context(points_from_range_image(img, mask, proj.mean, proj.std), cfg)  # type: ignore[attr-defined]
 
@@ -575,8 +584,6 @@ def _convert_frame(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Re-express predicted poses of frame A as poses of frame B using the known rigid offset A -> B of each frame
     (T_B = T_A * (T_A_gt^-1 T_B_gt)); (N, K, 3/4) predictions, (N, 3/4) ground truths of A and B."""
-    from biloc_core.geometry import compose, invert
-
     ti, qi = invert(t_from, q_from)
     t_off, q_off = compose(ti, qi, t_to, q_to)  # (N, 3), (N, 4): pose of B in A
     kk = t_hyp.shape[1]

@@ -20,6 +20,8 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("complexity", "complexity", "params, OPs and memory of every model preset (BiLoc Table 1 protocol)"),
     ("train", "train", "train a teacher or student localizer from bags (a recipe in config/)"),
     ("evaluate", "evaluate", "per-sequence errors, baselines, calibration, plots and predictions of a model"),
+    ("localize", "localize", "the node's pipeline over recorded bags: /pose + /pose_hypotheses bag, predictions"),
+    ("score", "score", "errors and covariance calibration of recorded pose estimates against a bag's ground truth"),
     ("bench", "bench", "time the packed 1-bit kernels against torch fp32 / bf16 on a preset's binary layers"),
     ("export", "export", "packed deploy model of a trained localizer (binary layers as bits for the C kernels)"),
     ("experiment", "experiment", "the BiLoc comparison on sim-town as a resumable plan; RESULTS.md from predictions"),
@@ -31,9 +33,11 @@ examples:
   biloc info ouster_bag --sensor os1_32_g --json
   biloc simulate --preset tiny --out data/tiny           # sim-town drives as ROS 2 bags + splits.yaml
   biloc convert nclt --root /data/nclt --split train --split test --out data/nclt-bags
-  biloc train --config config/simtown.yaml --out runs/teacher
-  biloc evaluate --model runs/teacher --bags data/tiny/test_00 --out eval/teacher
-  biloc export --checkpoint runs/biloc --out biloc.deploy.safetensors # packed deploy model
+  biloc train --config config/tiny.yaml --data data/tiny --out runs/tiny_teacher
+  biloc evaluate --model runs/tiny_teacher --bags data/tiny/test_00 --out eval/tiny_teacher
+  biloc export --checkpoint runs/tiny_teacher --out models/tiny_teacher.deploy.safetensors   # packed deploy model
+  biloc localize --model models/tiny_biloc.deploy.safetensors --bags data/tiny/test_00 --out loc/test_00
+  biloc score --estimates loc/test_00/estimates --truth data/tiny/test_00 --out score/test_00   # /pose vs truth
   biloc complexity --json                                # Table 1: params, OPs, memory per preset
   biloc bench kernels                                    # packed 1-bit kernels vs torch on the biloc shapes
 
@@ -83,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
 #: reverse, no permission): reported as one line, not a traceback. Other exceptions are bugs and keep theirs.
 PATH_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
 
-DEFAULT_INTERRUPTED = "nothing half-written was kept; run the same command again"
+#: The interrupted line of a subcommand without its own ``INTERRUPTED``: they write nothing, or only atomically.
+DEFAULT_INTERRUPTED = "nothing half-written was left; run the same command again"
 
 
 def _command_name(args: argparse.Namespace) -> str:

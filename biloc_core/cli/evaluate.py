@@ -18,15 +18,21 @@ from biloc_core.cli.argtypes import nonnegative_float, positive_float, positive_
 
 EPILOG = """\
 examples:
-  biloc evaluate --model runs/teacher/best.safetensors --bags sim/test_0 sim/test_1 --out eval/teacher
-  biloc evaluate --model runs/biloc --bags sim/test_0 --train-bags sim/train_0 sim/train_1 --out eval/biloc -k 8
-  biloc evaluate --model deploy/biloc.safetensors --bags nclt/2012-02-12 --frame sensor --out eval/nclt
+  biloc evaluate --model runs/tiny_teacher/best.safetensors --bags data/tiny/test_00 --out eval/tiny_teacher_best
+  biloc evaluate --model runs/tiny_biloc --bags data/tiny/test_00 --train-bags data/tiny/train_00 \
+      --out eval/tiny_biloc_k8 -k 8
+  biloc evaluate --model models/tiny_biloc.deploy.safetensors --bags data/tiny/test_00 --frame sensor \
+      --out eval/tiny_biloc_deploy
+  biloc evaluate --model runs/tiny_biloc --bags data/tiny/test_00 --out eval/tiny_biloc --overwrite   # again
 """
 
 #: What an evaluation writes into OUT (the frame cache, OUT/cache, is not among them: it is reused).
 RESULT_ENTRIES = ("results.json", "results.md", "table.json", "calibration.json", "predictions", "plots")
 
-INTERRUPTED = "the frame cache built so far is kept; run the same command again (it reuses the cache)"
+INTERRUPTED = (
+    "the frame cache built so far is kept; run the same command again (it reuses the cache; add --overwrite if "
+    "OUT already got its results.json)"
+)
 
 
 def clear_evaluation(out: str, overwrite: bool) -> bool:
@@ -84,6 +90,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cloud-topic", default=None)
     p.add_argument("--pose-topic", default=None)
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines (one per stage and bag)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch intra-op threads")
     p.add_argument("--device", default="cpu", help="cpu, cuda or auto")
 
@@ -93,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from biloc_core.bags.reader import require_clouds
     from biloc_core.cli.outputs import output_folder
     from biloc_core.evaluate import evaluate_model, markdown_table
     from biloc_core.inference.loader import file_format, resolve_checkpoint
@@ -101,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     output_folder(args.out)
     file_format(resolve_checkpoint(args.model))  # a missing or unreadable model is refused before OUT is touched
+    for bag in (args.bags or []) + (args.train_bags or []):
+        require_clouds(bag, args.cloud_topic, choose=False)  # so is a bag without clouds (the model names its topic)
     if clear_evaluation(args.out, args.overwrite):
         print(f"biloc evaluate: replaced the evaluation in {args.out} (--overwrite)", file=sys.stderr)
     ev = evaluate_model(
@@ -119,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         cloud_topic=args.cloud_topic,
         pose_topic=args.pose_topic,
-        progress=lambda msg: print(msg, flush=True),
+        progress=None if args.no_progress else lambda msg: print(msg, flush=True),
         device=args.device,
     )
     if not args.no_plots:
