@@ -99,3 +99,18 @@ def test_scan_cost_parts_add_up_per_path() -> None:
         assert row["encode"]["profile_ms"]["blocks"] > 0
         assert row["node_basis"]["p50_ms"] > 0 and row["paper_basis"]["p50_ms"] > 0
     assert len(scan_cost_lines(res)) == 1 + len(paths) * (3 + 2)  # stream, encode, 2 decodes, bases per path
+
+
+def test_cli_bench_model_deploy_only_with_parts(capsys: pytest.CaptureFixture[str]) -> None:
+    from biloc_core import kernels as K
+
+    argv = ["bench", "model", "--presets", PRESET, "--steps", "1", "-k", "2", "--repeats", "2", "--deploy-only"]
+    assert main([*argv, "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert {(r["preset"], r["variant"]) for r in res["rows"]} == {(PRESET, "deploy")}  # no fp32 / fake-quant rows
+    assert res["cpu"] and res["kernel_path"] == K.resolve_path(None)
+    sc = res["scan_cost"][PRESET]
+    assert list(sc["paths"]) == [p for p in K.available_paths() if p != "scalar"]
+    assert all(set(row["decode"]) == {"1", "2", "4"} for row in sc["paths"].values())
+    assert main([*argv, "--no-parts", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["scan_cost"] == {}
