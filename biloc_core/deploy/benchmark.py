@@ -15,34 +15,16 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import torch
 
 from biloc_core import kernels as K
 from biloc_core.deploy import binary_mac_share, to_deploy
-from biloc_core.deploy.scan_cost import cpu_model, scan_cost
+from biloc_core.deploy.scan_cost import cpu_model, latency, scan_cost
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.registry import build_model, get_config
 
 #: the paper's Table 5 figures (RTX 5090, ms): real-valued DiffLoc and the 1-bit model
 PAPER_TABLE5_MS = {"diffloc": 30.72, "binary": 14.83}
-
-
-def _latency(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
-    fn()
-    times, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-        cpu.append((time.process_time() - c0) * 1e3)
-    a = np.asarray(times)
-    return {
-        "p50_ms": float(np.percentile(a, 50)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "mean_ms": float(a.mean()),
-        "cpu_p50_ms": float(np.percentile(np.asarray(cpu), 50)),  # process CPU time: less sensitive to other load
-    }
 
 
 def _bases(model: Localizer, steps: int, k: int) -> dict[str, Callable[[], Any]]:
@@ -72,16 +54,16 @@ def _breakdown(model: Localizer, steps: int, repeats: int) -> dict[str, float]:
     den = model.denoiser
     x_t, t = torch.zeros(1, 3, 6), torch.tensor([500])
     out = {
-        "encode_3_frames_p50_ms": _latency(lambda: model.encode(images), repeats)["p50_ms"],
-        "decode_p50_ms": _latency(lambda: model.decode_window(feats, steps=steps, k=1, generator=gen), repeats)[
+        "encode_3_frames_p50_ms": latency(lambda: model.encode(images), repeats)["p50_ms"],
+        "decode_p50_ms": latency(lambda: model.decode_window(feats, steps=steps, k=1, generator=gen), repeats)[
             "p50_ms"
         ],
-        "denoiser_step_p50_ms": _latency(lambda: den(x_t, t, feats), repeats)["p50_ms"],
+        "denoiser_step_p50_ms": latency(lambda: den(x_t, t, feats), repeats)["p50_ms"],
     }
     trunk = getattr(den, "kernel_trunk", None)
     if trunk is not None:
         h = torch.zeros(1, 3, den.input_proj.out_features)
-        out["denoiser_trunk_p50_ms"] = _latency(lambda: trunk(h), repeats)["p50_ms"]
+        out["denoiser_trunk_p50_ms"] = latency(lambda: trunk(h), repeats)["p50_ms"]
     return out
 
 
@@ -178,7 +160,7 @@ def run_model_benchmark(
             if not deploy_only:
                 real = build_model(get_config(real_preset)).eval()
                 for basis, fn in _bases(real, steps, k).items():
-                    rows.append({"preset": real_preset, "variant": "fp32", "basis": basis, **_latency(fn, repeats)})
+                    rows.append({"preset": real_preset, "variant": "fp32", "basis": basis, **latency(fn, repeats)})
                 del real
             for name in presets:
                 student = build_model(get_config(name)).eval()
@@ -195,7 +177,7 @@ def run_model_benchmark(
                     variants.append(("deploy-per-step", to_deploy(student, decode=False)))
                 for variant, m in variants:
                     for basis, fn in _bases(m, steps, k).items():
-                        row = {"preset": name, "variant": variant, "basis": basis, **_latency(fn, repeats)}
+                        row = {"preset": name, "variant": variant, "basis": basis, **latency(fn, repeats)}
                         if variant.startswith("deploy"):
                             row["binary_macs_in_kernels_share"] = in_c / max(in_c + in_torch, 1)
                         rows.append(row)

@@ -54,17 +54,9 @@ def cpu_model() -> str:
     return name
 
 
-def _percentiles(ms: list[float], cpu: list[float]) -> dict[str, float]:
-    a = np.asarray(ms)
-    return {
-        "p50_ms": float(np.percentile(a, 50)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "cpu_p50_ms": float(np.percentile(np.asarray(cpu), 50)),
-    }
-
-
-def _latency(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
-    """Wall p50 / p99 and process-CPU p50 (ms) of ``repeats`` calls after one warm-up call."""
+def latency(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
+    """Wall p50 / p99 / mean and process-CPU p50 (ms) of ``repeats`` calls after one warm-up call (the CPU time moves
+    less with the other processes' load on a shared machine)."""
     fn()
     ms, cpu = [], []
     for _ in range(repeats):
@@ -72,11 +64,17 @@ def _latency(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
         fn()
         ms.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
-    return _percentiles(ms, cpu)
+    a = np.asarray(ms)
+    return {
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "mean_ms": float(a.mean()),
+        "cpu_p50_ms": float(np.percentile(np.asarray(cpu), 50)),
+    }
 
 
 def _profiled(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
-    """Mean CPU ms per call of every C profile slot over ``repeats`` calls (after the warm-up of :func:`_latency`).
+    """Mean CPU ms per call of every C profile slot over ``repeats`` calls (after the warm-up of :func:`latency`).
 
     The core's profile clock is wall time (two cheap reads per part); on a shared core a part's wall time includes the
     time this process waited for the core, so each call's slots are scaled by that call's process-CPU / wall ratio
@@ -209,22 +207,22 @@ def scan_cost(
                 with forced_path(path):
                     peak = stream_peak(path, runs=peak_runs)
                     row: dict[str, Any] = {"stream": peak}
-                    row["encode"] = {**_latency(encode, repeats), "profile_ms": _profiled(encode, repeats)}
+                    row["encode"] = {**latency(encode, repeats), "profile_ms": _profiled(encode, repeats)}
                     row["decode"] = {}
                     for k in ks:
 
                         def decode(k: int = k) -> None:
                             model.decode_window(cached, steps=steps, k=k, generator=gen)
 
-                        lat = _latency(decode, repeats)
+                        lat = latency(decode, repeats)
                         parts = _decode_parts(
                             _profiled(decode, repeats),
                             dec.plan.binary_macs(k, WINDOW, steps),
                             peak["median_bit_macs_per_s"],
                         )
                         row["decode"][str(k)] = {**lat, **parts}
-                    row["node_basis"] = _latency(node, repeats)
-                    row["paper_basis"] = _latency(paper, repeats)
+                    row["node_basis"] = latency(node, repeats)
+                    row["paper_basis"] = latency(paper, repeats)
                     out["paths"][path] = row
     finally:
         torch.set_num_threads(before)

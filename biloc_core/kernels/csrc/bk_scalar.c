@@ -1,19 +1,8 @@
-/* bk_scalar.c - the portable scalar path (any C99 compiler; __builtin_popcountll where GCC/Clang provide it). */
+/* bk_scalar.c - the portable scalar path (any C99 compiler; BK_POP64 is __builtin_popcountll where GCC / Clang
+ * provide it). */
 #include "bk_internal.h"
 
 #include <string.h>
-
-#if defined(__GNUC__) || defined(__clang__)
-#define BK_POPCNT(x) ((uint32_t)__builtin_popcountll(x))
-#else
-static uint32_t bk_popcnt_swar(uint64_t x) {
-    x = x - ((x >> 1) & 0x5555555555555555ULL);
-    x = (x & 0x3333333333333333ULL) + ((x >> 2) & 0x3333333333333333ULL);
-    x = (x + (x >> 4)) & 0x0F0F0F0F0F0F0F0FULL;
-    return (uint32_t)((x * 0x0101010101010101ULL) >> 56);
-}
-#define BK_POPCNT(x) bk_popcnt_swar(x)
-#endif
 
 void bk_micro_scalar(int op, const uint64_t *const *arows, int planes, size_t pstride, const uint64_t *panel,
                      size_t kw, int32_t *P) {
@@ -29,17 +18,17 @@ void bk_micro_scalar(int op, const uint64_t *const *arows, int planes, size_t ps
             const uint64_t x0 = a0[k], x1 = a1[k], x2 = a2[k], x3 = a3[k];
             if (op == BK_OP_XOR) {
                 for (c = 0; c < BK_NR; ++c) {
-                    acc[0][c] += BK_POPCNT(x0 ^ w[c]);
-                    acc[1][c] += BK_POPCNT(x1 ^ w[c]);
-                    acc[2][c] += BK_POPCNT(x2 ^ w[c]);
-                    acc[3][c] += BK_POPCNT(x3 ^ w[c]);
+                    acc[0][c] += BK_POP64(x0 ^ w[c]);
+                    acc[1][c] += BK_POP64(x1 ^ w[c]);
+                    acc[2][c] += BK_POP64(x2 ^ w[c]);
+                    acc[3][c] += BK_POP64(x3 ^ w[c]);
                 }
             } else {
                 for (c = 0; c < BK_NR; ++c) {
-                    acc[0][c] += BK_POPCNT(x0 & w[c]);
-                    acc[1][c] += BK_POPCNT(x1 & w[c]);
-                    acc[2][c] += BK_POPCNT(x2 & w[c]);
-                    acc[3][c] += BK_POPCNT(x3 & w[c]);
+                    acc[0][c] += BK_POP64(x0 & w[c]);
+                    acc[1][c] += BK_POP64(x1 & w[c]);
+                    acc[2][c] += BK_POP64(x2 & w[c]);
+                    acc[3][c] += BK_POP64(x3 & w[c]);
                 }
             }
         }
@@ -107,12 +96,12 @@ uint64_t bk_stream_scalar(const uint64_t *a, const uint64_t *b, size_t n, size_t
         __asm__ __volatile__("" : "+r"(a), "+r"(b)); /* keep the compiler from folding the repetitions */
 #endif
         for (k = 0; k + 4 <= n; k += 4) {
-            s0 += BK_POPCNT(a[k] ^ b[k]);
-            s1 += BK_POPCNT(a[k + 1] ^ b[k + 1]);
-            s2 += BK_POPCNT(a[k + 2] ^ b[k + 2]);
-            s3 += BK_POPCNT(a[k + 3] ^ b[k + 3]);
+            s0 += BK_POP64(a[k] ^ b[k]);
+            s1 += BK_POP64(a[k + 1] ^ b[k + 1]);
+            s2 += BK_POP64(a[k + 2] ^ b[k + 2]);
+            s3 += BK_POP64(a[k + 3] ^ b[k + 3]);
         }
-        for (; k < n; ++k) s0 += BK_POPCNT(a[k] ^ b[k]);
+        for (; k < n; ++k) s0 += BK_POP64(a[k] ^ b[k]);
     }
     return s0 + s1 + s2 + s3;
 }
