@@ -176,7 +176,9 @@ static int bk_attention_short(const bk_tlayer *l, size_t B, size_t L, const floa
                 float *restrict o = ctx + (b * L + i) * d + h * dh;
                 for (c = 0; c < dh; ++c) a[c] = 0;
                 for (j = 0; j < L; ++j) {
-                    const int32_t q = (int32_t)lev[i * L + j];
+                    /* the level as the AND form's planes count it: #{p < planes: lev >= p + 1} (a NaN level is 0) */
+                    int32_t q = 0, pl;
+                    for (pl = 0; pl < l->planes; ++pl) q += lev[i * L + j] >= (float)(pl + 1);
                     const float *restrict vr = vb + (b * L + j) * d + h * dh;
                     for (c = 0; c < dh; ++c) a[c] += vr[c] < 0.0f ? -q : q;
                 }
