@@ -15,32 +15,16 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import torch
 
+from biloc_core import kernels as K
 from biloc_core.deploy import binary_mac_share, to_deploy
+from biloc_core.deploy.scan_cost import cpu_model, latency, scan_cost
 from biloc_core.models.localizer import Localizer
 from biloc_core.models.registry import build_model, get_config
 
 #: the paper's Table 5 figures (RTX 5090, ms): real-valued DiffLoc and the 1-bit model
 PAPER_TABLE5_MS = {"diffloc": 30.72, "binary": 14.83}
-
-
-def _latency(fn: Callable[[], Any], repeats: int) -> dict[str, float]:
-    fn()
-    times, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-        cpu.append((time.process_time() - c0) * 1e3)
-    a = np.asarray(times)
-    return {
-        "p50_ms": float(np.percentile(a, 50)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "mean_ms": float(a.mean()),
-        "cpu_p50_ms": float(np.percentile(np.asarray(cpu), 50)),  # process CPU time: less sensitive to other load
-    }
 
 
 def _bases(model: Localizer, steps: int, k: int) -> dict[str, Callable[[], Any]]:
@@ -70,16 +54,16 @@ def _breakdown(model: Localizer, steps: int, repeats: int) -> dict[str, float]:
     den = model.denoiser
     x_t, t = torch.zeros(1, 3, 6), torch.tensor([500])
     out = {
-        "encode_3_frames_p50_ms": _latency(lambda: model.encode(images), repeats)["p50_ms"],
-        "decode_p50_ms": _latency(lambda: model.decode_window(feats, steps=steps, k=1, generator=gen), repeats)[
+        "encode_3_frames_p50_ms": latency(lambda: model.encode(images), repeats)["p50_ms"],
+        "decode_p50_ms": latency(lambda: model.decode_window(feats, steps=steps, k=1, generator=gen), repeats)[
             "p50_ms"
         ],
-        "denoiser_step_p50_ms": _latency(lambda: den(x_t, t, feats), repeats)["p50_ms"],
+        "denoiser_step_p50_ms": latency(lambda: den(x_t, t, feats), repeats)["p50_ms"],
     }
     trunk = getattr(den, "kernel_trunk", None)
     if trunk is not None:
         h = torch.zeros(1, 3, den.input_proj.out_features)
-        out["denoiser_trunk_p50_ms"] = _latency(lambda: trunk(h), repeats)["p50_ms"]
+        out["denoiser_trunk_p50_ms"] = latency(lambda: trunk(h), repeats)["p50_ms"]
     return out
 
 
@@ -148,6 +132,8 @@ def run_model_benchmark(
     unfused: bool = False,
     per_op: bool = False,
     per_step: bool = False,
+    deploy_only: bool = False,
+    parts: bool = True,
 ) -> dict[str, Any]:
     """p50 / p99 latency of ``real_preset`` in fp32 and of each student preset as fake-quant and deploy runtime.
 
@@ -158,24 +144,31 @@ def run_model_benchmark(
     call each (``to_deploy(trunk=False)``). ``per_step=True`` adds "deploy-per-step": the decoder trunk as one C
     call per DDIM step and the rest of each step in torch, instead of the whole decode as one C call
     (``to_deploy(decode=False)``, the previous runtime). ``breakdown`` holds, per student, the deploy runtime's
-    paper basis split into its three encodings and its decode (p50 of separate timings).
+    paper basis split into its three encodings and its decode (p50 of separate timings). ``deploy_only=True`` skips
+    the real-valued fp32 and the fake-quant rows. ``parts=True`` adds ``scan_cost``: per student and per SIMD dispatch
+    path, :func:`~biloc_core.deploy.scan_cost.scan_cost` (the path's stream peak, one encoding, decodes at K = 1, 4 and
+    ``k`` with their binary / real-valued parts, both bases).
     """
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     rows: list[dict[str, Any]] = []
     breakdown: dict[str, dict[str, Any]] = {}
+    scan: dict[str, dict[str, Any]] = {}
     try:
         with torch.inference_mode():  # as the node runs inference: no autograd bookkeeping, for every variant
             torch.manual_seed(0)
-            real = build_model(get_config(real_preset)).eval()
-            for basis, fn in _bases(real, steps, k).items():
-                rows.append({"preset": real_preset, "variant": "fp32", "basis": basis, **_latency(fn, repeats)})
-            del real
+            if not deploy_only:
+                real = build_model(get_config(real_preset)).eval()
+                for basis, fn in _bases(real, steps, k).items():
+                    rows.append({"preset": real_preset, "variant": "fp32", "basis": basis, **latency(fn, repeats)})
+                del real
             for name in presets:
                 student = build_model(get_config(name)).eval()
                 deploy = to_deploy(student)
                 in_c, in_torch = binary_mac_share(deploy, _bases(deploy, 1, 1)["paper"])
-                variants: list[tuple[str, Localizer]] = [("fake-quant", student), ("deploy", deploy)]
+                variants: list[tuple[str, Localizer]] = [("deploy", deploy)]
+                if not deploy_only:
+                    variants.insert(0, ("fake-quant", student))
                 if unfused:
                     variants.append(("deploy-unfused", to_deploy(student, fuse=False)))
                 if per_op:
@@ -184,12 +177,14 @@ def run_model_benchmark(
                     variants.append(("deploy-per-step", to_deploy(student, decode=False)))
                 for variant, m in variants:
                     for basis, fn in _bases(m, steps, k).items():
-                        row = {"preset": name, "variant": variant, "basis": basis, **_latency(fn, repeats)}
+                        row = {"preset": name, "variant": variant, "basis": basis, **latency(fn, repeats)}
                         if variant.startswith("deploy"):
                             row["binary_macs_in_kernels_share"] = in_c / max(in_c + in_torch, 1)
                         rows.append(row)
                 breakdown[name] = _breakdown(deploy, steps, repeats)
                 breakdown[name]["parts_cpu_ms"] = _part_cpu_ms(deploy, steps, repeats)  # type: ignore[assignment]
+                if parts:
+                    scan[name] = scan_cost(deploy, steps=steps, ks=tuple(sorted({1, 4, k})), node_k=k, repeats=repeats)
     finally:
         torch.set_num_threads(before)
 
@@ -216,4 +211,7 @@ def run_model_benchmark(
         "rows": rows,
         "speedups": speedups,
         "breakdown": breakdown,
+        "scan_cost": scan,
+        "cpu": cpu_model(),
+        "kernel_path": K.resolve_path(None),
     }
