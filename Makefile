@@ -1,5 +1,6 @@
 # BiLoc-ROS developer entry points.
-#   make test         - create .venv (Python 3.11, pinned deps), build the C extensions, run pytest
+#   make test         - create .venv (Python 3.11, pinned deps), build the C extensions, run pytest (all tests)
+#   make test-fast    - the same without the tests marked slow (the models' overfit runs: minutes each)
 #   make venv         - only the set-up: requirements.txt; the ROS 2 Jazzy wheels (requirements-ros.txt) only where
 #                       `import rclpy` fails (never beside a real ROS install: source its setup.bash first, and the
 #                       venv then sees it through --system-site-packages); the build wheels for the tests' tf2_msgs
@@ -17,7 +18,7 @@ STAMP := $(VENV)/.biloc-installed
 NATIVE := $(VENV)/.biloc-native
 NATIVE_SRC := biloc_core/_projection.c biloc_core/binary/_attnquant.c $(wildcard biloc_core/kernels/*.c biloc_core/kernels/csrc/*.c biloc_core/kernels/csrc/*.h)
 
-.PHONY: venv test demo lint clean ctest ctest-aarch64 cross-tools
+.PHONY: venv test test-fast demo lint clean ctest ctest-aarch64 cross-tools
 
 venv: $(NATIVE)
 
@@ -50,8 +51,12 @@ $(NATIVE): $(STAMP) $(NATIVE_SRC)
 	$(PY) setup.py -q build_ext --inplace
 	touch $(NATIVE)
 
+# the whole suite (CI's command); test-fast: the local loop, without the tests marked slow (the models' overfit runs)
 test: $(NATIVE)
 	$(PY) -m pytest -q
+
+test-fast: $(NATIVE)
+	$(PY) -m pytest -q -m "not slow"
 
 demo: $(NATIVE)
 	$(PY) scripts/demo.py $(DEMO_ARGS)

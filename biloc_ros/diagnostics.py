@@ -5,10 +5,15 @@ Counters add up at every instant: ``received = localized + sum(dropped) + in_fli
 stale, overload, inactive, superseded) and ``in_flight`` counts scans queued for or inside the worker. Malformed scans
 are also counted by defect (:data:`biloc_ros.cloud_input.DEFECTS`).
 
-Times: ``latency`` = receive (the subscription callback) -> the pose published, on the steady clock;
-``input_delay`` = the node's clock at receive minus the header stamp (sim time under ``use_sim_time``);
-``start_age`` = the node's clock when processing starts minus the stamp, reported per diagnostics period so that a
-growing trend under overload shows.
+Times: ``latency`` = receive (the subscription callback) -> the pose published, on the steady clock (the first
+localized scan after configure is reported on its own, ``first scan latency``: it pays one-off costs such as
+rosbags generating its deserializer and the kernels' first calls);
+``processing cpu`` = the worker thread's CPU time per localized scan (decode of the message to the pose published:
+less sensitive than wall time to other processes on the core); ``input_delay`` = the node's clock at receive minus
+the header stamp (sim time under ``use_sim_time``);
+``queue wait`` = receive -> the worker starting on the scan (steady clock: the age the node adds before it works on a
+scan, independent of how the clouds are stamped), reported per diagnostics period so that a growing trend under
+overload shows.
 """
 
 from __future__ import annotations
@@ -50,9 +55,11 @@ class NodeStats:
             self.ambiguous = 0
             self.latency_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
             self.input_delay_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
+            self.cpu_ms: deque[float] = deque(maxlen=LATENCY_SAMPLES)
             self._start_age_ms: list[float] = []
             self.last_spread_m = float("nan")
             self.last_outcome = ""
+            self.first_latency_ms = float("nan")
 
     # --- writers ---------------------------------------------------------------------------------------------
     def on_receive(self, queued: bool) -> None:
@@ -71,23 +78,27 @@ class NodeStats:
                 self.in_flight -= 1
             self.last_outcome = key
 
-    def on_start(self, age_ms: float, input_delay_ms: float) -> None:
+    def on_start(self, queue_wait_ms: float, input_delay_ms: float) -> None:
         with self._lock:
-            self._start_age_ms.append(age_ms)
+            self._start_age_ms.append(queue_wait_ms)
             self.input_delay_ms.append(input_delay_ms)
 
-    def on_localized(self, latency_ms: float, spread_m: float, ambiguous: bool) -> None:
+    def on_localized(self, latency_ms: float, spread_m: float, ambiguous: bool, cpu_ms: float = float("nan")) -> None:
         with self._lock:
             self.localized += 1
             self.in_flight -= 1
-            self.latency_ms.append(latency_ms)
+            if self.localized == 1:
+                self.first_latency_ms = latency_ms
+            else:
+                self.latency_ms.append(latency_ms)
+                self.cpu_ms.append(cpu_ms)
             self.last_spread_m = spread_m
             self.ambiguous += int(ambiguous)
             self.last_outcome = "ambiguous" if ambiguous else "localized"
 
     # --- the report --------------------------------------------------------------------------------------------
     def snapshot(self) -> dict[str, str]:
-        """Key -> value strings for the DiagnosticStatus (start ages: those since the previous snapshot)."""
+        """Key -> value strings for the DiagnosticStatus (queue waits: those since the previous snapshot)."""
         with self._lock:
             ages, self._start_age_ms = self._start_age_ms, []
             out = {
@@ -104,10 +115,12 @@ class NodeStats:
             for k, v in sorted(self.malformed.items()):
                 out[f"malformed {k}"] = str(v)
             out.update(_percentiles("latency", self.latency_ms))
+            out.update(_percentiles("processing cpu", self.cpu_ms))
+            out["first scan latency (ms)"] = _fmt(self.first_latency_ms)
             out.update(_percentiles("input delay", self.input_delay_ms))
-            out["start age p50 (ms)"] = _fmt(np.percentile(ages, 50)) if ages else "nan"
-            out["start age max (ms)"] = _fmt(max(ages)) if ages else "nan"
-            out["start age samples"] = str(len(ages))
+            out["queue wait p50 (ms)"] = _fmt(np.percentile(ages, 50)) if ages else "nan"
+            out["queue wait max (ms)"] = _fmt(max(ages)) if ages else "nan"
+            out["queue wait samples"] = str(len(ages))
             out["hypothesis spread (m)"] = _fmt(self.last_spread_m, 3)
             out["last outcome"] = self.last_outcome
         return out

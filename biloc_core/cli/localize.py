@@ -18,10 +18,16 @@ import sys
 
 EPILOG = """\
 examples:
-  biloc localize --model biloc.deploy.safetensors --bags data/tiny/test_00 --out loc/test_00
-  biloc localize --model runs/biloc --bags a b --hypotheses 16 --seed 3 --threads 2 --out loc/ab
+  biloc localize --model models/tiny_biloc.deploy.safetensors --bags data/tiny/test_00 --out loc/test_00
+  biloc localize --model runs/tiny_biloc --bags data/tiny/test_00 data/tiny/val_00 --hypotheses 16 --seed 3 \
+      --threads 2 --out loc/two_bags
   biloc score --estimates loc/test_00/estimates --truth data/tiny/test_00 --out score/test_00
 """
+
+INTERRUPTED = (
+    "OUT/estimates is left incomplete (the bag being written was not closed); remove OUT, or choose a new --out, "
+    "and run the same command again"
+)
 
 _TYPES = {"int": int, "float": float, "str": str, "float_list": float}
 

@@ -15,21 +15,34 @@ and the diffusion settings are unchanged.
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 from torch import nn
 
+from biloc_core.binary.options import OPTION_NAMES, fold_options
 from biloc_core.diffusion import DiffusionConfig, DiffusionSchedule
 from biloc_core.errors import ConfigError
+from biloc_core.models.bhvit import BHViT
+from biloc_core.models.binaryvit import BinaryViT
 from biloc_core.models.denoiser import PoseDenoiser
 from biloc_core.models.localizer import Localizer
+from biloc_core.models.reactnet_vit import ReActNetViT
+from biloc_core.models.teacher import TeacherEncoder
 
 WIDTH_FACTOR = 1 / 8
 DEPTH_FACTOR = 1 / 2
 
-BACKBONE_KINDS = ("teacher", "reactnet_vit", "binaryvit", "bhvit")
+#: The frame encoder class of each backbone kind.
+BACKBONE_CLASSES: dict[str, type[nn.Module]] = {
+    "teacher": TeacherEncoder,
+    "reactnet_vit": ReActNetViT,
+    "binaryvit": BinaryViT,
+    "bhvit": BHViT,
+}
+BACKBONE_KINDS = tuple(BACKBONE_CLASSES)
 
 #: backbone / decoder keyword arguments that are widths and depths (scaled by the CPU-scale factors)
 _WIDTH_KEYS = {"dim", "dims", "mlp_dim", "mlp_dims", "stem_base", "stem_hidden"}
@@ -241,30 +254,39 @@ def get_config(name: str) -> ModelConfig:
 # building
 
 
+def backbone_class(cfg: BackboneConfig) -> type[nn.Module]:
+    """The encoder class of ``cfg.kind``. ConfigError (one line: the unknown names and the accepted ones) when
+    ``cfg.kwargs`` names an argument the class does not take; checked without building anything."""
+    cls = BACKBONE_CLASSES[cfg.kind]
+    params = inspect.signature(cls.__init__).parameters
+    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        names = set(params) - {"self", "in_channels", "image_hw"}
+        if "options" in names:  # the binary options arrive as flat keys (binary.options.OPTION_NAMES)
+            names = (names - {"options"}) | set(OPTION_NAMES)
+        accepted = sorted(names)
+        unknown = sorted(set(cfg.kwargs) - names)
+        if unknown:
+            raise ConfigError(
+                f"backbone {cfg.kind!r} ({cls.__name__}) takes no argument {', '.join(map(repr, unknown))} (set in "
+                f"backbone.kwargs, e.g. by model.overrides); it takes {accepted}"
+            )
+    return cls
+
+
 def build_backbone(cfg: BackboneConfig, in_channels: int = 5, image_hw: tuple[int, int] = (32, 512)) -> nn.Module:
     """The frame encoder of ``cfg``: (N, in_channels, H, W) -> (N, feature_dim)."""
     kwargs = {k: _tupled(v) for k, v in cfg.kwargs.items()}
     if "windows" in kwargs:
         kwargs["windows"] = tuple(tuple(w) for w in kwargs["windows"])
     kwargs.update(in_channels=in_channels, image_hw=tuple(image_hw))
+    cls = backbone_class(cfg)
+    kwargs = fold_options(cls, kwargs)  # the class's own binary options, the configuration's flat keys over them
     try:
-        if cfg.kind == "teacher":
-            from biloc_core.models.teacher import TeacherEncoder
-
-            return TeacherEncoder(**kwargs)
-        if cfg.kind == "reactnet_vit":
-            from biloc_core.models.reactnet_vit import ReActNetViT
-
-            return ReActNetViT(**kwargs)
-        if cfg.kind == "binaryvit":
-            from biloc_core.models.binaryvit import BinaryViT
-
-            return BinaryViT(**kwargs)
-        from biloc_core.models.bhvit import BHViT
-
-        return BHViT(**kwargs)
+        return cls(**kwargs)
     except TypeError as err:
-        raise ConfigError(f"backbone {cfg.kind!r} does not accept the arguments {sorted(kwargs)}: {err}") from err
+        raise ConfigError(
+            f"backbone {cfg.kind!r} ({cls.__name__}) cannot be built from {sorted(kwargs)}: {err}"
+        ) from err
 
 
 def build_model(cfg: ModelConfig) -> Localizer:

@@ -6,12 +6,26 @@
  * steps are written op by op in the order the deploy runtime's torch code runs them (one IEEE float32 operation
  * each, no FMA: the core is built with -ffp-contract=off), so outside the softmax (libm expf here, torch's own
  * vectorised exp there) the results are bit-equal to that runtime.
+ *
+ * The compute functions (bk_transformer_f32, bk_msmha_f32, bk_msgdc_f32) are compiled once per x86 dispatch path:
+ * here as the portable build (suffix _portable), and in bk_trunk_avx2.c / bk_trunk_avx512.c, which include this file
+ * under a target pragma (BK_TRUNK_CLONE, suffix _avx2 / _avx512), so that the compiler vectorises their elementwise
+ * loops for the path's vector width. The loops are written without reassociation (every sum in its order, one IEEE
+ * float32 operation per step, no FMA), so every build gives the same bits; the public entry points at the end of
+ * the portable build pick the build of the resolved path.
  */
+#ifndef BK_TRUNK_CLONE
 #include "bk_internal.h"
 
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+
+#define BK_TRUNK_SUFFIX _portable
+#endif
+#define BK_TRUNK_CAT2(a, b) a##b
+#define BK_TRUNK_CAT(a, b) BK_TRUNK_CAT2(a, b)
+#define BK_TRUNK_NAME(name) BK_TRUNK_CAT(name, BK_TRUNK_SUFFIX)
 
 /* u >= 0 ? u : a, as a bit select (branch-free: a float ?: with a multiply in one arm stays a mispredicted branch) */
 static float bk_select_nonneg(float u, float a) {
@@ -30,8 +44,10 @@ static float bk_select_nonneg(float u, float a) {
 static int bk_block_linear_run(const bk_block_linear *l, const float *x, size_t M, const float *res, size_t P,
                                float *out, int path) {
     size_t i, j, j0;
+    const double t0 = bk_prof_start();
     const int rc = bk_linear_f32(x, M, l->K, (ptrdiff_t)l->K, l->offset, l->w, l->N, BK_OUT_F32, l->scale, l->bias,
                                  NULL, NULL, out, l->N, path, 1);
+    bk_prof_stop(BK_PROF_LINEAR, t0);
     if (rc != BK_OK) return rc;
     if (P == 0 || l->N % P) return BK_ERR_ARG;
     for (i = 0; i < M; ++i) {
@@ -83,17 +99,110 @@ typedef struct {
 } bk_attn_scratch;
 
 /* Binary attention of one layer on qb = q - thr_q, kb, vb (T, d), ctx (T, d) = alpha_h (lev sign(vb)) */
+/* P = softmax(S / sqrt(dh)) per row of the L x L integer block S (max subtracted), then the quantizer's integer
+ * levels, into P (L x L floats) */
+static void bk_attn_levels(const bk_tlayer *l, size_t L, float sq, float alpha, float zp, const int32_t *S, float *P) {
+    size_t i, j;
+    for (i = 0; i < L; ++i) {
+        float *p = P + i * L, mx, sum = 0.0f;
+        for (j = 0; j < L; ++j) p[j] = (float)S[i * L + j] / sq;
+        mx = p[0];
+        for (j = 1; j < L; ++j) mx = p[j] > mx ? p[j] : mx;
+        for (j = 0; j < L; ++j) {
+            p[j] = expf(p[j] - mx);
+            sum = sum + p[j];
+        }
+        for (j = 0; j < L; ++j) {
+            float v = p[j] / sum;
+            float lev;
+            v = l->level_mult * v;
+            v = v / alpha;
+            v = v + zp;
+            lev = nearbyintf(v); /* round half to even (the default rounding mode), as torch.round */
+            lev = lev < 0.0f ? 0.0f : lev;
+            p[j] = lev > (float)l->planes ? (float)l->planes : lev;
+        }
+    }
+}
+
+/* Short sequences (the decoder's 3 frame tokens): the per (sequence, head) GEMMs would be all call overhead, so
+ * Q and K of every token and head are packed by one call each (rows (t, h) of dh bits) and the products are direct
+ * loops over all sequences and heads at once: S_ij = dh - 2 popcount(q_i XOR k_j), then the levels of every block,
+ * then AV_ic = sum_j lev_ij sign(v_jc) (lev_ij in {0 .. planes}): the same integers as the XOR and AND-plane GEMMs. */
+#define BK_ATTN_DIRECT_L 8
+
+static int bk_attention_short(const bk_tlayer *l, size_t B, size_t L, const float *qb, const float *kb,
+                              const float *vb, float *ctx, int path) {
+    const size_t d = l->d, H = l->heads, dh = l->d / l->heads, kwh = bk_words(dh), rows = B * L * H;
+    const size_t blocks = B * H, LL = L * L;
+    const float sq = (float)sqrt((double)dh); /* torch: scores / math.sqrt(dh), the scalar rounded to float32 */
+    const size_t bytes = 2 * rows * kwh * sizeof(uint64_t) + blocks * LL * (sizeof(int32_t) + sizeof(float)) +
+                         L * dh * sizeof(int32_t) + 8;
+    uint64_t *qa = (uint64_t *)malloc(bytes);
+    uint64_t *ka;
+    int32_t *S, *acc;
+    float *P;
+    size_t b, h, i, j, c, wd;
+    int rc;
+    double t0 = bk_prof_start();
+    if (!qa) return BK_ERR_NOMEM;
+    ka = qa + rows * kwh, S = (int32_t *)(ka + rows * kwh), P = (float *)(S + blocks * LL);
+    acc = (int32_t *)(P + blocks * LL);
+    rc = bk_pack_rows_f32(qb, rows, dh, (ptrdiff_t)dh, 1, NULL, qa, kwh, path);
+    if (rc == BK_OK) rc = bk_pack_rows_f32(kb, rows, dh, (ptrdiff_t)dh, 1, NULL, ka, kwh, path);
+    if (rc != BK_OK) {
+        free(qa);
+        return rc;
+    }
+    for (b = 0; b < B; ++b)
+        for (h = 0; h < H; ++h)
+            for (i = 0; i < L; ++i)
+                for (j = 0; j < L; ++j) {
+                    const uint64_t *qr = qa + ((b * L + i) * H + h) * kwh, *kr = ka + ((b * L + j) * H + h) * kwh;
+                    uint32_t pc = 0;
+                    for (wd = 0; wd < kwh; ++wd) pc += BK_POP64(qr[wd] ^ kr[wd]);
+                    S[(b * H + h) * LL + i * L + j] = (int32_t)dh - 2 * (int32_t)pc;
+                }
+    bk_prof_stop(BK_PROF_ATTN, t0);
+    for (b = 0; b < B; ++b)
+        for (h = 0; h < H; ++h)
+            bk_attn_levels(l, L, sq, l->level_alpha[h], l->level_zp[h], S + (b * H + h) * LL, P + (b * H + h) * LL);
+    t0 = bk_prof_start();
+    for (b = 0; b < B; ++b)
+        for (h = 0; h < H; ++h) {
+            const float alpha = l->level_alpha[h], *lev = P + (b * H + h) * LL;
+            for (i = 0; i < L; ++i) {
+                int32_t *restrict a = acc + i * dh;
+                float *restrict o = ctx + (b * L + i) * d + h * dh;
+                for (c = 0; c < dh; ++c) a[c] = 0;
+                for (j = 0; j < L; ++j) {
+                    /* the level as the AND form's planes count it: #{p < planes: lev >= p + 1} (a NaN level is 0) */
+                    int32_t q = 0, pl;
+                    for (pl = 0; pl < l->planes; ++pl) q += lev[i * L + j] >= (float)(pl + 1);
+                    const float *restrict vr = vb + (b * L + j) * d + h * dh;
+                    for (c = 0; c < dh; ++c) a[c] += vr[c] < 0.0f ? -q : q;
+                }
+                for (c = 0; c < dh; ++c) o[c] = (float)a[c] * alpha;
+            }
+        }
+    bk_prof_stop(BK_PROF_ATTN, t0);
+    free(qa);
+    return BK_OK;
+}
+
 static int bk_attention(const bk_tlayer *l, size_t B, size_t L, const float *qb, const float *kb, const float *vb,
                         float *ctx, const bk_attn_scratch *s, int path) {
     const size_t d = l->d, dh = l->d / l->heads, kwh = bk_words(dh), kwl = bk_words(L);
     const float sq = (float)sqrt((double)dh); /* torch: scores / math.sqrt(dh), the scalar rounded to float32 */
-    size_t b, h, i, j, c;
+    size_t b, h, i, c;
     int rc;
+    if (L <= BK_ATTN_DIRECT_L) return bk_attention_short(l, B, L, qb, kb, vb, ctx, path);
     for (b = 0; b < B; ++b)
         for (h = 0; h < l->heads; ++h) {
             const size_t base = b * L * d + h * dh; /* element (token b L + i, channel h dh + c) at base + i d + c */
             const float alpha = l->level_alpha[h], zp = l->level_zp[h];
             bk_gemm_desc g;
+            double t0 = bk_prof_start();
             /* S = sign(Q) sign(K)^T: Q rows packed, K rows as panels; integer dot products over dh */
             rc = bk_pack_rows_f32(qb + base, L, dh, (ptrdiff_t)d, 1, NULL, s->a, kwh, path);
             if (rc != BK_OK) return rc;
@@ -103,29 +212,11 @@ static int bk_attention(const bk_tlayer *l, size_t B, size_t L, const float *qb,
             g.op = BK_OP_XOR, g.a = s->a, g.M = L, g.lda = kwh, g.planes = 1, g.w = s->wp, g.N = L, g.K = dh;
             g.kw = kwh, g.out_kind = BK_OUT_INT32, g.out = s->S, g.ldo = L;
             rc = bk_gemm(&g, path, 1);
+            bk_prof_stop(BK_PROF_ATTN, t0);
             if (rc != BK_OK) return rc;
-            /* P = softmax(S / sqrt(dh)) per row (max subtracted), then the integer levels of the quantizer */
-            for (i = 0; i < L; ++i) {
-                float *p = s->P + i * L, mx, sum = 0.0f;
-                for (j = 0; j < L; ++j) p[j] = (float)s->S[i * L + j] / sq;
-                mx = p[0];
-                for (j = 1; j < L; ++j) mx = p[j] > mx ? p[j] : mx;
-                for (j = 0; j < L; ++j) {
-                    p[j] = expf(p[j] - mx);
-                    sum = sum + p[j];
-                }
-                for (j = 0; j < L; ++j) {
-                    float v = p[j] / sum;
-                    float lev;
-                    v = l->level_mult * v;
-                    v = v / alpha;
-                    v = v + zp;
-                    lev = nearbyintf(v); /* round half to even (the default rounding mode), as torch.round */
-                    lev = lev < 0.0f ? 0.0f : lev;
-                    p[j] = lev > (float)l->planes ? (float)l->planes : lev;
-                }
-            }
+            bk_attn_levels(l, L, sq, alpha, zp, s->S, s->P);
             /* AV = lev sign(V): levels split into {0,1} planes (rows), V columns (channels) as panels over tokens */
+            t0 = bk_prof_start();
             rc = bk_pack_levels_f32(s->P, L, L, (ptrdiff_t)L, 1, l->planes, s->a, kwl, L * kwl);
             if (rc != BK_OK) return rc;
             rc = bk_pack_panels_f32(vb + base, dh, L, 1, (ptrdiff_t)d, s->wp);
@@ -134,6 +225,7 @@ static int bk_attention(const bk_tlayer *l, size_t B, size_t L, const float *qb,
             g.op = BK_OP_AND, g.a = s->a, g.M = L, g.lda = kwl, g.planes = l->planes, g.plane_stride = L * kwl;
             g.w = s->wp, g.N = dh, g.K = L, g.kw = kwl, g.out_kind = BK_OUT_INT32, g.out = s->AV, g.ldo = dh;
             rc = bk_gemm(&g, path, 1);
+            bk_prof_stop(BK_PROF_ATTN, t0);
             if (rc != BK_OK) return rc;
             for (i = 0; i < L; ++i)
                 for (c = 0; c < dh; ++c) ctx[base + i * d + c] = (float)s->AV[i * dh + c] * alpha;
@@ -161,11 +253,13 @@ static int bk_tlayer_valid(const bk_tlayer *l) {
     return 1;
 }
 
+#ifndef BK_TRUNK_CLONE
 size_t bk_tlayer_tap_floats(const bk_tlayer *layers, size_t n_layers, size_t T) {
     size_t i, n = 0;
     for (i = 0; i < n_layers; ++i) n += T * (3 * layers[i].d + layers[i].ffn);
     return n;
 }
+#endif
 
 /* Scratch of a run: float rows for the attention's sequences (rows_att) and for the tokens (T), attention blocks. */
 typedef struct {
@@ -223,12 +317,11 @@ static int bk_attn_core(const bk_tlayer *l, size_t Bs, size_t L, bk_work *w, int
         const float *restrict q = w->q, *restrict k = w->k, *restrict v = w->v;
         const float *restrict tq = l->thr_q, *restrict tk = l->thr_k, *restrict tv = l->thr_v;
         float *restrict qb = w->qb, *restrict kb = w->kb, *restrict vb = w->vb;
-        for (i = 0; i < R; ++i)
-            for (j = 0; j < d; ++j) {
-                qb[i * d + j] = q[i * d + j] - tq[j];
-                kb[i * d + j] = k[i * d + j] - tk[j];
-                vb[i * d + j] = v[i * d + j] - tv[j];
-            }
+        for (i = 0; i < R * d; i += d) { /* one loop per array: each vectorises */
+            for (j = 0; j < d; ++j) qb[i + j] = q[i + j] - tq[j];
+            for (j = 0; j < d; ++j) kb[i + j] = k[i + j] - tk[j];
+            for (j = 0; j < d; ++j) vb[i + j] = v[i + j] - tv[j];
+        }
     }
     if ((rc = bk_attention(l, Bs, L, w->qb, w->kb, w->vb, w->c, &w->s, p)) != BK_OK) return rc;
     {
@@ -259,13 +352,23 @@ static int bk_mlp_core(const bk_block_linear *fc1, const bk_block_linear *fc2, c
     size_t i, j, u;
     int rc;
     if ((rc = bk_block_linear_run(fc1, n, T, n, d, h, p)) != BK_OK) return rc;
-    for (i = 0; i < T; ++i)
-        for (j = 0; j < d; ++j) {
-            const float *hr = h + i * F + j * r;
-            float sum = hr[0];
-            for (u = 1; u < r; ++u) sum = sum + hr[u];
-            pool[i * d + j] = sum / (float)r;
+    /* pool[i, j] = (((h[i, j r] + h[i, j r + 1]) + ...) + h[i, j r + r - 1]) / r; the models' ratios 2, 4 and 8 with
+     * a constant stride, so that the loop over j vectorises (the same sums in the same order) */
+#define BK_POOL_RATIO(R)                                                                                              \
+    for (i = 0; i < T; ++i)                                                                                           \
+        for (j = 0; j < d; ++j) {                                                                                     \
+            const float *hr = h + i * F + j * (R);                                                                    \
+            float sum = hr[0];                                                                                        \
+            for (u = 1; u < (R); ++u) sum = sum + hr[u];                                                              \
+            pool[i * d + j] = sum / (float)(R);                                                                       \
         }
+    switch (r) {
+    case 2: BK_POOL_RATIO(2) break;
+    case 4: BK_POOL_RATIO(4) break;
+    case 8: BK_POOL_RATIO(8) break;
+    default: BK_POOL_RATIO(r) break;
+    }
+#undef BK_POOL_RATIO
     if ((rc = bk_block_linear_run(fc2, h, T, pool, d, o, p)) != BK_OK) return rc;
     bk_layerscale(o, T, d, ls_s, ls_m);
     return BK_OK;
@@ -314,7 +417,8 @@ static int bk_add_shifts(float *x, const float *o, const float *n, size_t B, siz
     return BK_OK;
 }
 
-int bk_transformer_f32(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L, float *taps, int path) {
+int BK_TRUNK_NAME(bk_transformer_f32)(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L,
+                                      float *taps, int path) {
     const size_t T = B * L;
     const bk_tlayer *ls[256];
     size_t li, i;
@@ -367,6 +471,7 @@ static int bk_msmha_valid(const bk_msmha *b) {
 
 static size_t bk_msmha_windows(const bk_msmha *b) { return (b->H / b->wh) * (b->W / b->ww); }
 
+#ifndef BK_TRUNK_CLONE
 size_t bk_msmha_tap_floats(const bk_msmha *blocks, size_t n_blocks, size_t B) {
     size_t i, n = 0;
     for (i = 0; i < n_blocks; ++i) {
@@ -376,6 +481,7 @@ size_t bk_msmha_tap_floats(const bk_msmha *blocks, size_t n_blocks, size_t B) {
     }
     return n;
 }
+#endif
 
 /* torch's nearest-neighbour source index (upsample_nearest2d without scales) for output index o */
 static size_t bk_nearest(size_t o, size_t in, size_t out) {
@@ -388,7 +494,7 @@ static size_t bk_nearest(size_t o, size_t in, size_t out) {
 
 /* Token LayerNorm of one row of C values: mean and biased variance accumulated in double, then torch's form
  * y = (x * rstd + (-rstd * mean)) * g + b in float32 (torch accumulates its moments differently: equal to ~1 ulp). */
-void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y) {
+static void bk_ln_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y) {
     double mean = 0.0, var = 0.0;
     float rstd, shift;
     size_t c;
@@ -406,7 +512,7 @@ void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, 
     }
 }
 
-int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
+int BK_TRUNK_NAME(bk_msmha_f32)(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
     const bk_tlayer *ls[256];
     size_t bi, rows_att = 0, T = 0, Lmax = 0, i;
     bk_work w;
@@ -459,10 +565,10 @@ int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, fl
                 const size_t y0 = (wi / nx) * wh, x0 = (wi % nx) * ww, s0 = (b * nw + wi) * L;
                 for (a = 0; a < wh; ++a)
                     for (j = 0; j < ww; ++j)
-                        bk_layernorm_row(w.m + (b * HW + (y0 + a) * W + x0 + j) * d, d, blk->ln_g, blk->ln_b,
+                        bk_ln_row(w.m + (b * HW + (y0 + a) * W + x0 + j) * d, d, blk->ln_g, blk->ln_b,
                                          blk->ln_eps, w.n + (s0 + a * ww + j) * d);
                 for (gi = 0; gi < nw; ++gi)
-                    bk_layernorm_row(glob + gi * d, d, blk->ln_g, blk->ln_b, blk->ln_eps, w.n + (s0 + nloc + gi) * d);
+                    bk_ln_row(glob + gi * d, d, blk->ln_g, blk->ln_b, blk->ln_eps, w.n + (s0 + nloc + gi) * d);
             }
         }
         if ((rc = bk_attn_core(l, B * nw, L, &w, p)) != BK_OK) break;
@@ -509,6 +615,7 @@ int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, fl
     return rc;
 }
 
+#ifndef BK_TRUNK_CLONE
 /* ------------------------------------------------------------------ flat description */
 static int bk_tl_floats(int64_t off, size_t len, const float *f, size_t nf, int optional, const float **out) {
     if (off < 0) {
@@ -623,6 +730,8 @@ int bk_msmha_from_table(const int64_t *table, size_t n_table, const float *f, si
     return BK_OK;
 }
 
+#endif
+
 /* ------------------------------------------------------------------ BHViT's MSGDC blocks */
 static int bk_msgdc_valid(const bk_msgdc *g) {
     size_t i;
@@ -642,13 +751,15 @@ static int bk_msgdc_valid(const bk_msgdc *g) {
            g->fc1.gamma && g->fc2.gamma && g->fc1.slope && g->fc2.slope && g->fc1.zeta && g->fc2.zeta;
 }
 
+#ifndef BK_TRUNK_CLONE
 size_t bk_msgdc_tap_floats(const bk_msgdc *blocks, size_t n_blocks, size_t B) {
     size_t i, n = 0;
     for (i = 0; i < n_blocks; ++i) n += B * blocks[i].H * blocks[i].W * (2 * blocks[i].d + blocks[i].fc1.N);
     return n;
 }
+#endif
 
-int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
+int BK_TRUNK_NAME(bk_msgdc_f32)(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
     size_t bi, i, dmax = 0, T, d, H, W, F;
     float *mem, *n, *pad, *y, *tot, *n2, *h, *pool, *o;
     int rc = BK_OK;
@@ -690,7 +801,12 @@ int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, fl
             cd.pad_h = dl, cd.pad_w = 0, cd.dil_h = dl, cd.dil_w = dl; /* zero elevation padding: taps count 0 */
             cd.w = g->conv_w[k], cd.Cout = d, cd.out_kind = BK_OUT_F32, cd.scale = g->conv_scale[k];
             cd.bias = g->conv_bias[k], cd.out = y;
-            if ((rc = bk_conv2d(&cd, p, 1)) != BK_OK) break;
+            {
+                const double t0 = bk_prof_start();
+                rc = bk_conv2d(&cd, p, 1);
+                bk_prof_stop(BK_PROF_CONV, t0);
+            }
+            if (rc != BK_OK) break;
             /* total = RPReLU_1(y_1); total = total + RPReLU_k(y_k) */
             for (i = 0; i < T; ++i)
                 for (j = 0; j < d; ++j) {
@@ -720,6 +836,7 @@ int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, fl
     return rc;
 }
 
+#ifndef BK_TRUNK_CLONE
 int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, size_t nf, const uint64_t *w,
                         size_t nw, bk_msgdc *out, size_t max_blocks, size_t *n_blocks) {
     size_t bi, i;
@@ -771,3 +888,47 @@ int bk_msgdc_from_table(const int64_t *table, size_t n_table, const float *f, si
     }
     return BK_OK;
 }
+
+/* ------------------------------------------------------------------ entry points: the build of the resolved path */
+void bk_layernorm_row(const float *x, size_t C, const float *g, const float *b, float eps, float *y) {
+    bk_ln_row(x, C, g, b, eps, y);
+}
+
+/* BK_TRUNK_DISPATCH(fn, slot, args): fn's build for the resolved path p, timed in the profile slot */
+#ifdef BK_X86
+#define BK_TRUNK_DISPATCH(fn, slot, args)                                                                             \
+    do {                                                                                                              \
+        const double t0 = bk_prof_start();                                                                            \
+        const int rc =                                                                                                \
+            p == BK_PATH_AVX512 ? fn##_avx512 args : (p == BK_PATH_AVX2 ? fn##_avx2 args : fn##_portable args);     \
+        bk_prof_stop(slot, t0);                                                                                       \
+        return rc;                                                                                                    \
+    } while (0)
+#else
+#define BK_TRUNK_DISPATCH(fn, slot, args)                                                                             \
+    do {                                                                                                              \
+        const double t0 = bk_prof_start();                                                                            \
+        const int rc = fn##_portable args;                                                                            \
+        bk_prof_stop(slot, t0);                                                                                       \
+        return rc;                                                                                                    \
+    } while (0)
+#endif
+
+int bk_transformer_f32(const bk_tlayer *layers, size_t n_layers, float *x, size_t B, size_t L, float *taps, int path) {
+    const int p = bk_resolve_path(path);
+    if (p < 0) return p;
+    BK_TRUNK_DISPATCH(bk_transformer_f32, BK_PROF_TRUNK, (layers, n_layers, x, B, L, taps, p));
+}
+
+int bk_msmha_f32(const bk_msmha *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
+    const int p = bk_resolve_path(path);
+    if (p < 0) return p;
+    BK_TRUNK_DISPATCH(bk_msmha_f32, BK_PROF_BLOCKS, (blocks, n_blocks, x, B, taps, p));
+}
+
+int bk_msgdc_f32(const bk_msgdc *blocks, size_t n_blocks, float *x, size_t B, float *taps, int path) {
+    const int p = bk_resolve_path(path);
+    if (p < 0) return p;
+    BK_TRUNK_DISPATCH(bk_msgdc_f32, BK_PROF_BLOCKS, (blocks, n_blocks, x, B, taps, p));
+}
+#endif /* !BK_TRUNK_CLONE */
