@@ -1,12 +1,15 @@
 # sim-town `demo`: the shipped default model (issue 21; docs/demo-model.md has every command and its wall time).
+# scripts/train_demo_model.sh runs these steps (resumable):
 #
 #   biloc simulate --preset demo --out data/demo                                   # bags + splits.yaml
 #   biloc train --config config/demo.yaml --out runs/demo_teacher --threads 1       # bhvit-fp-t, the teacher
 #   biloc train --config config/demo.yaml --out runs/demo_biloc --threads 1 \
-#       --set train.stage=student --set model.preset=biloc-t \
-#       --set aux.enabled=true --set train.teacher=$PWD/runs/demo_teacher           # the BiLoc student
-#   biloc export --model runs/demo_biloc --out ...
+#       --set train.stage=student --set model.preset=biloc-t --set model.overrides={} \
+#       --set aux.enabled=true --set train.teacher=$PWD/runs/demo_teacher --set train.epochs=16   # the BiLoc student
+#   biloc export --checkpoint runs/demo_biloc --out biloc_core/default_model/biloc-t-demo.deploy.safetensors
 #
+# One torch thread: two spun on the shared 2 cores (~30x slower). The student trains 16 epochs (the standard
+# comparison's student length; the hour's budget), the teacher the 20 below.
 # The recipe is config/simtown.yaml's (the CPU recipe: x0 prediction, eight noise draws per window, standardised
 # features, the DDIM x0 clamp) with the comparison's teacher, BHViT's full-precision twin trained with the
 # students' losses (biloc_core.experiment.FP_TEACHER), batch 8 (the standard profile's), and the demo's bags: its

@@ -10,11 +10,13 @@
 # runs/demo_logs/steps.tsv (start UTC, seconds, exit status, command); each step's output to runs/demo_logs/<step>.log.
 #
 # Environment: BILOC (the `biloc` command; default: biloc_core.cli.main run by PYTHON), PYTHON (default
-# python3), THREADS (torch threads, default 1), NICE (default 5), STUDENT_EPOCHS (default: the recipe's).
+# .venv/bin/python, what `make venv` creates), THREADS (torch threads, default 1), NICE (default 5),
+# STUDENT_EPOCHS (default 16).
 set -eu
-PYTHON=${PYTHON:-python3}
+PYTHON=${PYTHON:-.venv/bin/python}
 THREADS=${THREADS:-1}  # one: two torch threads on the shared 2 cores ran ~30x slower (spinning)
 NICE=${NICE:-5}
+STUDENT_EPOCHS=${STUDENT_EPOCHS:-16}  # the shipped student's (docs/demo-model.md); the teacher runs the recipe's 20
 DATA=data/demo
 TEACHER=runs/demo_teacher
 STUDENT=runs/demo_biloc
@@ -56,8 +58,7 @@ step teacher biloc train --config config/demo.yaml --out "$TEACHER" --threads "$
 
 step student biloc train --config config/demo.yaml --out "$STUDENT" --threads "$THREADS" --no-progress \
     $(resume_flag "$STUDENT") --set train.stage=student --set model.preset=biloc-t --set 'model.overrides={}' \
-    --set aux.enabled=true --set "train.teacher=$PWD/$TEACHER" \
-    ${STUDENT_EPOCHS:+--set train.epochs=$STUDENT_EPOCHS}
+    --set aux.enabled=true --set "train.teacher=$PWD/$TEACHER" --set "train.epochs=$STUDENT_EPOCHS"
 
 step export biloc export --checkpoint "$STUDENT" --out "$MODELS/biloc-t-demo.deploy.safetensors" --json
 step model_file "$PYTHON" -c 'import sys
