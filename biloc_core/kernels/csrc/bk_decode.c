@@ -177,6 +177,44 @@ static int bk_decoder_valid(const bk_decoder *dec) {
            dec->ln_b && dec->w_h2_t && dec->b_h2;
 }
 
+/* the index of the first sequence before m whose seq features are bit for bit sequence m's, else m */
+static size_t bk_first_equal(const float *z, size_t seq, size_t m) {
+    size_t j;
+    if (seq == 0) return 0; /* no features: every sequence's rows are the same (z may be NULL) */
+    for (j = 0; j < m; ++j)
+        if (memcmp(z + j * seq, z + m * seq, seq * sizeof(float)) == 0) break;
+    return j;
+}
+
+/* The step-invariant part of the input projection of every row, base (M N, d) = b_in + W_z z_r + W_flag flag_r.
+ * A sequence whose features are bit for bit those of an earlier one (the K hypotheses of a window share its
+ * features) copies that sequence's rows: the same inputs give the same bits. The others are computed in runs of
+ * consecutive sequences, one GEMM call per run (each output's sum in input order whatever the rows per call). */
+static void bk_decode_base(const bk_decoder *dec, const float *z, size_t M, size_t N, size_t P, size_t in_dim,
+                           double *base, int p) {
+    const size_t d = dec->d, feat = dec->feat, seq = N * feat;
+    size_t m = 0, m1, r;
+    while (m < M) {
+        for (m1 = m; m1 < M && bk_first_equal(z, seq, m1) == m1; ++m1) {
+        } /* sequences m .. m1 - 1: the run that no earlier sequence equals */
+        if (m1 > m) {
+            for (r = m * N; r < m1 * N; ++r) bk_from_float(dec->b_in, d, base + r * d);
+            bk_gemm_acc(z + m * seq, (m1 - m) * N, feat, feat, dec->w_in_t + (P + dec->time_dim) * d, d,
+                        base + m * N * d, d, p);
+            if (dec->pivot_flag) {
+                const float flag = 1.0f;
+                for (r = m * N; r < m1 * N; r += N)
+                    bk_gemm_acc(&flag, 1, 1, 1, dec->w_in_t + (in_dim - 1) * d, d, base + r * d, d, p);
+            }
+            m = m1;
+            continue;
+        }
+        /* sequence m repeats an earlier one: its rows are that one's */
+        memcpy(base + m * N * d, base + bk_first_equal(z, seq, m) * N * d, N * d * sizeof(double));
+        ++m;
+    }
+}
+
 static int bk_ddim_decode_run(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
                               const float *temb, const float *coef, const float *clip, float *taps, int path);
 
@@ -215,12 +253,7 @@ static int bk_ddim_decode_run(const bk_decoder *dec, const float *z, float *x, s
     h = mem, u = h + T * d, y = u + T * P, eps = y + 2 * T * hid;
     base = dmem, tpart = base + T * d, acc = tpart + d;
     /* the step-invariant part of the input projection: b_in + W_z z_r + W_flag flag_r */
-    for (r = 0; r < T; ++r) bk_from_float(dec->b_in, d, base + r * d);
-    bk_gemm_acc(z, T, dec->feat, dec->feat, dec->w_in_t + (P + dec->time_dim) * d, d, base, d, p);
-    if (dec->pivot_flag) {
-        const float flag = 1.0f;
-        for (r = 0; r < T; r += N) bk_gemm_acc(&flag, 1, 1, 1, dec->w_in_t + (in_dim - 1) * d, d, base + r * d, d, p);
-    }
+    bk_decode_base(dec, z, M, N, P, in_dim, base, p);
     for (s = 0; s < S && rc == BK_OK; ++s) {
         const float *c = coef + 4 * s;
         /* the time embedding's part (one row for all sequences: every row shares t_s) */

@@ -883,6 +883,9 @@ static void test_decode(int path) {
     bk_decoder dec;
     size_t li, i;
     for (i = 0; i < nf; ++i) freqs[i] = (float)(1u << i);
+    if (rnd() & 1) /* sequences that repeat an earlier one's features (a window's K hypotheses): the copied rows */
+        for (i = 1; i < M; ++i)
+            if (rnd() & 1) memcpy(z + i * N * feat, z + (rnd() % i) * N * feat, 4 * N * feat);
     if (rnd() & 1) { /* bounds that bite: x0 estimates reach several units */
         for (i = 0; i < 6; ++i) clipv[i] = 0.2f + 1.3f * (float)(rnd() % 1000) / 1000.0f;
         clip = clipv;
