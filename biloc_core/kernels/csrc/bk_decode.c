@@ -9,6 +9,9 @@
 #include "bk_internal.h"
 
 #include <math.h>
+#if defined(BK_X86) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
 #include <stdlib.h>
 #include <string.h>
 
@@ -19,8 +22,9 @@
  * torch's own rounding of its GEMM). The same C body is compiled plain and, on x86, for AVX2 (the avx2 path) and
  * AVX-512 (the avx512 path) with GCC / Clang vector extensions: tiles of 4 rows x (2 vectors of V doubles) and of 1
  * row x 2V for the remaining rows (the decode's K = 1 has 3 rows per sequence) keep their accumulators in registers
- * over the whole sum, each weight converted once per tile. No FMA (-ffp-contract=off keeps every multiply and add
- * separately rounded) and no reassociation: every path gives the same bits as the scalar loop. */
+ * over the whole sum, each weight converted once per tile. No contraction (-ffp-contract=off keeps every multiply
+ * and add separately rounded; the AVX-512 tile's explicit FMA rounds the same, see there) and no reassociation:
+ * every path gives the same bits as the scalar loop. */
 #if defined(BK_X86) && defined(__GNUC__)
 #define BK_DEF_TILES(V, TGT, vd, vf)                                                                                  \
     typedef double vd __attribute__((vector_size(8 * V)));                                                            \
@@ -36,7 +40,6 @@
         return v;                                                                                                     \
     }
 BK_DEF_TILES(4, "avx2", bk_v4d, bk_v4f)
-BK_DEF_TILES(8, "avx2,avx512f", bk_v8d, bk_v8f)
 /* columns j0 .. j0 + 2V - 1 of rows r0 .. R - 1 (the caller then runs the scalar loop on rows r0 .. R - 1 no more) */
 #define BK_TILES(V, vd)                                                                                               \
     for (; r0 + 4 <= R; r0 += 4) {                                                                                    \
@@ -70,22 +73,26 @@ BK_DEF_TILES(8, "avx2,avx512f", bk_v8d, bk_v8f)
     }
 #define BK_TILE_AVX2 BK_TILES(4, bk_v4d)
 /* AVX-512: nr (1 .. 8, a constant where inlined) rows x 16 columns, 2 nr accumulators of 8 doubles (<= 16 of the 32
- * vector registers), so that each weight vector is converted once per 8 rows */
+ * vector registers), so that each weight vector is converted once per 8 rows. The product of two floats is exact in
+ * double (24 + 24 significand bits <= 53, exponents far inside double's range), so a fused multiply-add
+ * round(a w + c) is the separately rounded round(round(a w) + c) of the other paths bit for bit: one FMA instead of
+ * a multiply and an add, each weight and input converted by one instruction (vcvtps2pd of a load / a broadcast). */
 static inline __attribute__((always_inline, target("avx2,avx512f"))) void
 bk_tile_avx512(const int nr, const float *restrict in, size_t ldi, size_t K, const float *restrict w_t, size_t n,
                double *restrict o, size_t ldo) {
-    bk_v8d c0[8], c1[8];
+    __m512d c0[8], c1[8];
     size_t k;
     int r;
-    for (r = 0; r < nr; ++r) c0[r] = bk_v8d_ldd(o + (size_t)r * ldo), c1[r] = bk_v8d_ldd(o + (size_t)r * ldo + 8);
+    for (r = 0; r < nr; ++r) c0[r] = _mm512_loadu_pd(o + (size_t)r * ldo), c1[r] = _mm512_loadu_pd(o + (size_t)r * ldo + 8);
     for (k = 0; k < K; ++k) {
-        const bk_v8d w0 = bk_v8d_ldf(w_t + k * n), w1 = bk_v8d_ldf(w_t + k * n + 8);
+        const __m512d w0 = _mm512_cvtps_pd(_mm256_loadu_ps(w_t + k * n));
+        const __m512d w1 = _mm512_cvtps_pd(_mm256_loadu_ps(w_t + k * n + 8));
         for (r = 0; r < nr; ++r) {
-            const double a = (double)in[(size_t)r * ldi + k];
-            c0[r] += a * w0, c1[r] += a * w1;
+            const __m512d a = _mm512_cvtps_pd(_mm256_broadcast_ss(in + (size_t)r * ldi + k));
+            c0[r] = _mm512_fmadd_pd(a, w0, c0[r]), c1[r] = _mm512_fmadd_pd(a, w1, c1[r]);
         }
     }
-    for (r = 0; r < nr; ++r) memcpy(o + (size_t)r * ldo, &c0[r], 64), memcpy(o + (size_t)r * ldo + 8, &c1[r], 64);
+    for (r = 0; r < nr; ++r) _mm512_storeu_pd(o + (size_t)r * ldo, c0[r]), _mm512_storeu_pd(o + (size_t)r * ldo + 8, c1[r]);
 }
 #define BK_TILE_AVX512_CASE(n)                                                                                        \
     case n: bk_tile_avx512(n, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo); break
