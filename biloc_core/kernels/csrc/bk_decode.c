@@ -72,34 +72,45 @@ BK_DEF_TILES(4, "avx2", bk_v4d, bk_v4f)
         memcpy(o, &c0, 8 * V), memcpy(o + V, &c1, 8 * V);                                                             \
     }
 #define BK_TILE_AVX2 BK_TILES(4, bk_v4d)
-/* AVX-512: nr (1 .. 8, a constant where inlined) rows x 16 columns, 2 nr accumulators of 8 doubles (<= 16 of the 32
- * vector registers), so that each weight vector is converted once per 8 rows. The product of two floats is exact in
- * double (24 + 24 significand bits <= 53, exponents far inside double's range), so a fused multiply-add
- * round(a w + c) is the separately rounded round(round(a w) + c) of the other paths bit for bit: one FMA instead of
- * a multiply and an add, each weight and input converted by one instruction (vcvtps2pd of a load / a broadcast). */
+/* AVX-512: nr (1 .. 8, a constant where inlined) rows x the columns of masks m0 (0 .. 7) and m1 (8 .. 15), 2 nr
+ * accumulators of 8 doubles (<= 16 of the 32 vector registers), so that each weight vector is converted once per 8
+ * rows; masked loads and stores cover a last block narrower than 16 columns (the head's 6 outputs). The product of
+ * two floats is exact in double (24 + 24 significand bits <= 53, exponents far inside double's range), so a fused
+ * multiply-add round(a w + c) is the separately rounded round(round(a w) + c) of the other paths bit for bit: one FMA
+ * instead of a multiply and an add, each weight and input converted by one instruction. */
 static inline __attribute__((always_inline, target("avx2,avx512f"))) void
 bk_tile_avx512(const int nr, const float *restrict in, size_t ldi, size_t K, const float *restrict w_t, size_t n,
-               double *restrict o, size_t ldo) {
+               double *restrict o, size_t ldo, __mmask8 m0, __mmask8 m1) {
     __m512d c0[8], c1[8];
     size_t k;
     int r;
-    for (r = 0; r < nr; ++r) c0[r] = _mm512_loadu_pd(o + (size_t)r * ldo), c1[r] = _mm512_loadu_pd(o + (size_t)r * ldo + 8);
+    for (r = 0; r < nr; ++r) {
+        c0[r] = _mm512_maskz_loadu_pd(m0, o + (size_t)r * ldo);
+        c1[r] = _mm512_maskz_loadu_pd(m1, o + (size_t)r * ldo + 8);
+    }
     for (k = 0; k < K; ++k) {
-        const __m512d w0 = _mm512_cvtps_pd(_mm256_loadu_ps(w_t + k * n));
-        const __m512d w1 = _mm512_cvtps_pd(_mm256_loadu_ps(w_t + k * n + 8));
+        const __m512d w0 = _mm512_cvtps_pd(_mm512_castps512_ps256(_mm512_maskz_loadu_ps(m0, w_t + k * n)));
+        const __m512d w1 = _mm512_cvtps_pd(_mm512_castps512_ps256(_mm512_maskz_loadu_ps(m1, w_t + k * n + 8)));
         for (r = 0; r < nr; ++r) {
             const __m512d a = _mm512_cvtps_pd(_mm256_broadcast_ss(in + (size_t)r * ldi + k));
             c0[r] = _mm512_fmadd_pd(a, w0, c0[r]), c1[r] = _mm512_fmadd_pd(a, w1, c1[r]);
         }
     }
-    for (r = 0; r < nr; ++r) _mm512_storeu_pd(o + (size_t)r * ldo, c0[r]), _mm512_storeu_pd(o + (size_t)r * ldo + 8, c1[r]);
+    for (r = 0; r < nr; ++r) {
+        _mm512_mask_storeu_pd(o + (size_t)r * ldo, m0, c0[r]);
+        _mm512_mask_storeu_pd(o + (size_t)r * ldo + 8, m1, c1[r]);
+    }
 }
 #define BK_TILE_AVX512_CASE(n)                                                                                        \
-    case n: bk_tile_avx512(n, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo); break
+    case n: bk_tile_avx512(n, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo, m0, m1); break
+/* every block of up to 16 columns, all rows (the caller's scalar loop gets none) */
 #define BK_TILE_AVX512                                                                                                \
     {                                                                                                                 \
         const size_t n_ = n;                                                                                          \
-        for (; r0 + 8 <= R; r0 += 8) bk_tile_avx512(8, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo); \
+        const unsigned mask = (1u << nb) - 1u; /* nb <= 16 */                                                         \
+        const __mmask8 m0 = (__mmask8)(mask & 0xffu), m1 = (__mmask8)(mask >> 8);                                     \
+        for (; r0 + 8 <= R; r0 += 8)                                                                                  \
+            bk_tile_avx512(8, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo, m0, m1);                 \
         switch (R - r0) {                                                                                             \
             BK_TILE_AVX512_CASE(1); BK_TILE_AVX512_CASE(2); BK_TILE_AVX512_CASE(3); BK_TILE_AVX512_CASE(4);           \
             BK_TILE_AVX512_CASE(5); BK_TILE_AVX512_CASE(6); BK_TILE_AVX512_CASE(7);                                   \
@@ -109,13 +120,14 @@ bk_tile_avx512(const int nr, const float *restrict in, size_t ldi, size_t K, con
     }
 #endif
 #define BK_NO_TILE
-/* column blocks of NB (the tile's width); blocks narrower than NB (the last one) take the scalar loop */
-#define BK_GEMM_ACC_BODY(NB, TILE)                                                                                    \
+/* column blocks of NB (the tile's width); blocks narrower than NB (the last one) take the scalar loop unless the
+ * tile takes them too (PARTIAL) */
+#define BK_GEMM_ACC_BODY(NB, TILE, PARTIAL)                                                                           \
     size_t j0, k, r0, r, j;                                                                                           \
     for (j0 = 0; j0 < n; j0 += NB) {                                                                                  \
         const size_t nb = n - j0 < NB ? n - j0 : NB;                                                                  \
         r0 = 0;                                                                                                       \
-        if (nb == NB) {                                                                                               \
+        if (nb == NB || PARTIAL) {                                                                                    \
             TILE                                                                                                      \
         }                                                                                                             \
         for (r = r0; r < R; ++r) {                                                                                    \
@@ -130,20 +142,20 @@ bk_tile_avx512(const int nr, const float *restrict in, size_t ldi, size_t K, con
 
 static void bk_gemm_acc_plain(const float *restrict in, size_t R, size_t ldi, size_t K, const float *restrict w_t,
                               size_t n, double *restrict out, size_t ldo) {
-    BK_GEMM_ACC_BODY(8, BK_NO_TILE)
+    BK_GEMM_ACC_BODY(8, BK_NO_TILE, 0)
 }
 
 #if defined(BK_X86) && defined(__GNUC__)
 __attribute__((target("avx2"))) static void bk_gemm_acc_avx2(const float *restrict in, size_t R, size_t ldi, size_t K,
                                                              const float *restrict w_t, size_t n, double *restrict out,
                                                              size_t ldo) {
-    BK_GEMM_ACC_BODY(8, BK_TILE_AVX2)
+    BK_GEMM_ACC_BODY(8, BK_TILE_AVX2, 0)
 }
 
 __attribute__((target("avx2,avx512f"))) static void bk_gemm_acc_avx512(const float *restrict in, size_t R, size_t ldi,
                                                                        size_t K, const float *restrict w_t, size_t n,
                                                                        double *restrict out, size_t ldo) {
-    BK_GEMM_ACC_BODY(16, BK_TILE_AVX512)
+    BK_GEMM_ACC_BODY(16, BK_TILE_AVX512, 1)
 }
 #endif
 
