@@ -124,12 +124,17 @@ class NodeRun:
         name = f"{self.ns}/biloc_localizer: localization"
         return [{kv.key: kv.value for kv in st.values} for _, a in self.diag for st in a.status if st.name == name]
 
-    def wait_counted(self, n: int) -> dict[str, str]:
-        def done():
-            r = self.reports()
-            return r[-1] if r and r[-1]["scans received"] == str(n) and r[-1]["scans in flight"] == "0" else None
+    def wait_settled(self) -> dict[str, str]:
+        """The node's report once its counters settle: two reports after this call with nothing in flight and the
+        same received count (a burst may lose clouds before the node's subscription: received <= published)."""
+        start = len(self.reports())
 
-        return self.client.spin_until(done, 300, f"{n} scans counted")
+        def done():
+            r = self.reports()[start:]
+            settled = len(r) >= 2 and r[-1]["scans in flight"] == "0"
+            return r[-1] if settled and r[-1]["scans received"] == r[-2]["scans received"] else None
+
+        return self.client.spin_until(done, 300, "the node's counters to settle")
 
     def stop(self) -> int:
         return self.proc.stop(signal.SIGINT)
@@ -144,7 +149,7 @@ def paced(run: NodeRun, clouds: list[bytes]) -> dict[str, float]:
         run.client.spin_until(lambda i=i: len(run.poses) > i, 300, f"pose {i}")
         client_ms.append((run.poses[i][0] - t0) * 1e3)
         run.client.spin_until(lambda t0=t0: time.monotonic() - t0 >= PACE_S, 5)  # PACE_S apart at least
-    rep = run.wait_counted(len(clouds))
+    rep = run.wait_settled()
     c = np.asarray(client_ms[1:])
     return {
         "node_p50_ms": float(rep["latency p50 (ms)"]),
@@ -163,7 +168,7 @@ def overload(run: NodeRun, clouds: list[bytes], period_s: float) -> dict:
     for i, raw in enumerate(clouds):
         run.client.spin_until(lambda i=i: time.monotonic() >= t_start + i * period_s, 60)
         run.pub.publish(raw)
-    rep = run.wait_counted(len(clouds))
+    rep = run.wait_settled()
     name = f"{run.ns}/biloc_localizer: localization"
     arrivals = [t for t, a in run.diag if any(st.name == name for st in a.status) and t >= t_start]
     gaps = np.diff(arrivals) if len(arrivals) > 1 else np.array([float("nan")])
@@ -175,6 +180,7 @@ def overload(run: NodeRun, clouds: list[bytes], period_s: float) -> dict:
     half = mx.size // 2
     return {
         "publish_period_ms": period_s * 1e3,
+        "published": len(clouds),
         "received": int(rep["scans received"]),
         "localized": int(rep["scans localized"]),
         "dropped": dropped,
@@ -213,9 +219,10 @@ def markdown(res: dict) -> str:
     o = res["overload"]
     lines += [
         "",
-        f"Overload ({o['model']}, K = {o['k']}): {o['received']} clouds published every "
+        f"Overload ({o['model']}, K = {o['k']}): {o['published']} clouds published every "
         f"{o['publish_period_ms']:.0f} ms "
-        f"(half the paced receive -> publish p50): localized {o['localized']}, dropped {o['dropped']} "
+        f"(half the paced receive -> publish p50), {o['received']} received by the node: localized "
+        f"{o['localized']}, dropped {o['dropped']} "
         f"(received = localized + dropped: {o['adds_up']}); queue wait (receive -> processing start) per 0.5 s report: "
         f"median of the maxima {o['queue_wait_max_ms_first_half_median']:.0f} ms in the first half, "
         f"{o['queue_wait_max_ms_second_half_median']:.0f} ms in the second, slope "
