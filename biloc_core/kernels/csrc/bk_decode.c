@@ -9,6 +9,9 @@
 #include "bk_internal.h"
 
 #include <math.h>
+#if defined(BK_X86) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
 #include <stdlib.h>
 #include <string.h>
 
@@ -19,8 +22,9 @@
  * torch's own rounding of its GEMM). The same C body is compiled plain and, on x86, for AVX2 (the avx2 path) and
  * AVX-512 (the avx512 path) with GCC / Clang vector extensions: tiles of 4 rows x (2 vectors of V doubles) and of 1
  * row x 2V for the remaining rows (the decode's K = 1 has 3 rows per sequence) keep their accumulators in registers
- * over the whole sum, each weight converted once per tile. No FMA (-ffp-contract=off keeps every multiply and add
- * separately rounded) and no reassociation: every path gives the same bits as the scalar loop. */
+ * over the whole sum, each weight converted once per tile. No contraction (-ffp-contract=off keeps every multiply
+ * and add separately rounded; the AVX-512 tile's explicit FMA rounds the same, see there) and no reassociation:
+ * every path gives the same bits as the scalar loop. */
 #if defined(BK_X86) && defined(__GNUC__)
 #define BK_DEF_TILES(V, TGT, vd, vf)                                                                                  \
     typedef double vd __attribute__((vector_size(8 * V)));                                                            \
@@ -36,7 +40,6 @@
         return v;                                                                                                     \
     }
 BK_DEF_TILES(4, "avx2", bk_v4d, bk_v4f)
-BK_DEF_TILES(8, "avx2,avx512f", bk_v8d, bk_v8f)
 /* columns j0 .. j0 + 2V - 1 of rows r0 .. R - 1 (the caller then runs the scalar loop on rows r0 .. R - 1 no more) */
 #define BK_TILES(V, vd)                                                                                               \
     for (; r0 + 4 <= R; r0 += 4) {                                                                                    \
@@ -69,30 +72,45 @@ BK_DEF_TILES(8, "avx2,avx512f", bk_v8d, bk_v8f)
         memcpy(o, &c0, 8 * V), memcpy(o + V, &c1, 8 * V);                                                             \
     }
 #define BK_TILE_AVX2 BK_TILES(4, bk_v4d)
-/* AVX-512: nr (1 .. 8, a constant where inlined) rows x 16 columns, 2 nr accumulators of 8 doubles (<= 16 of the 32
- * vector registers), so that each weight vector is converted once per 8 rows */
+/* AVX-512: nr (1 .. 8, a constant where inlined) rows x the columns of masks m0 (0 .. 7) and m1 (8 .. 15), 2 nr
+ * accumulators of 8 doubles (<= 16 of the 32 vector registers), so that each weight vector is converted once per 8
+ * rows; masked loads and stores cover a last block narrower than 16 columns (the head's 6 outputs). The product of
+ * two floats is exact in double (24 + 24 significand bits <= 53, exponents far inside double's range), so a fused
+ * multiply-add round(a w + c) is the separately rounded round(round(a w) + c) of the other paths bit for bit: one FMA
+ * instead of a multiply and an add, each weight and input converted by one instruction. */
 static inline __attribute__((always_inline, target("avx2,avx512f"))) void
 bk_tile_avx512(const int nr, const float *restrict in, size_t ldi, size_t K, const float *restrict w_t, size_t n,
-               double *restrict o, size_t ldo) {
-    bk_v8d c0[8], c1[8];
+               double *restrict o, size_t ldo, __mmask8 m0, __mmask8 m1) {
+    __m512d c0[8], c1[8];
     size_t k;
     int r;
-    for (r = 0; r < nr; ++r) c0[r] = bk_v8d_ldd(o + (size_t)r * ldo), c1[r] = bk_v8d_ldd(o + (size_t)r * ldo + 8);
+    for (r = 0; r < nr; ++r) {
+        c0[r] = _mm512_maskz_loadu_pd(m0, o + (size_t)r * ldo);
+        c1[r] = _mm512_maskz_loadu_pd(m1, o + (size_t)r * ldo + 8);
+    }
     for (k = 0; k < K; ++k) {
-        const bk_v8d w0 = bk_v8d_ldf(w_t + k * n), w1 = bk_v8d_ldf(w_t + k * n + 8);
+        const __m512d w0 = _mm512_cvtps_pd(_mm512_castps512_ps256(_mm512_maskz_loadu_ps(m0, w_t + k * n)));
+        const __m512d w1 = _mm512_cvtps_pd(_mm512_castps512_ps256(_mm512_maskz_loadu_ps(m1, w_t + k * n + 8)));
         for (r = 0; r < nr; ++r) {
-            const double a = (double)in[(size_t)r * ldi + k];
-            c0[r] += a * w0, c1[r] += a * w1;
+            const __m512d a = _mm512_cvtps_pd(_mm256_broadcast_ss(in + (size_t)r * ldi + k));
+            c0[r] = _mm512_fmadd_pd(a, w0, c0[r]), c1[r] = _mm512_fmadd_pd(a, w1, c1[r]);
         }
     }
-    for (r = 0; r < nr; ++r) memcpy(o + (size_t)r * ldo, &c0[r], 64), memcpy(o + (size_t)r * ldo + 8, &c1[r], 64);
+    for (r = 0; r < nr; ++r) {
+        _mm512_mask_storeu_pd(o + (size_t)r * ldo, m0, c0[r]);
+        _mm512_mask_storeu_pd(o + (size_t)r * ldo + 8, m1, c1[r]);
+    }
 }
 #define BK_TILE_AVX512_CASE(n)                                                                                        \
-    case n: bk_tile_avx512(n, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo); break
+    case n: bk_tile_avx512(n, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo, m0, m1); break
+/* every block of up to 16 columns, all rows (the caller's scalar loop gets none) */
 #define BK_TILE_AVX512                                                                                                \
     {                                                                                                                 \
         const size_t n_ = n;                                                                                          \
-        for (; r0 + 8 <= R; r0 += 8) bk_tile_avx512(8, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo); \
+        const unsigned mask = (1u << nb) - 1u; /* nb <= 16 */                                                         \
+        const __mmask8 m0 = (__mmask8)(mask & 0xffu), m1 = (__mmask8)(mask >> 8);                                     \
+        for (; r0 + 8 <= R; r0 += 8)                                                                                  \
+            bk_tile_avx512(8, in + r0 * ldi, ldi, K, w_t + j0, n_, out + r0 * ldo + j0, ldo, m0, m1);                 \
         switch (R - r0) {                                                                                             \
             BK_TILE_AVX512_CASE(1); BK_TILE_AVX512_CASE(2); BK_TILE_AVX512_CASE(3); BK_TILE_AVX512_CASE(4);           \
             BK_TILE_AVX512_CASE(5); BK_TILE_AVX512_CASE(6); BK_TILE_AVX512_CASE(7);                                   \
@@ -102,13 +120,14 @@ bk_tile_avx512(const int nr, const float *restrict in, size_t ldi, size_t K, con
     }
 #endif
 #define BK_NO_TILE
-/* column blocks of NB (the tile's width); blocks narrower than NB (the last one) take the scalar loop */
-#define BK_GEMM_ACC_BODY(NB, TILE)                                                                                    \
+/* column blocks of NB (the tile's width); blocks narrower than NB (the last one) take the scalar loop unless the
+ * tile takes them too (PARTIAL) */
+#define BK_GEMM_ACC_BODY(NB, TILE, PARTIAL)                                                                           \
     size_t j0, k, r0, r, j;                                                                                           \
     for (j0 = 0; j0 < n; j0 += NB) {                                                                                  \
         const size_t nb = n - j0 < NB ? n - j0 : NB;                                                                  \
         r0 = 0;                                                                                                       \
-        if (nb == NB) {                                                                                               \
+        if (nb == NB || PARTIAL) {                                                                                    \
             TILE                                                                                                      \
         }                                                                                                             \
         for (r = r0; r < R; ++r) {                                                                                    \
@@ -123,20 +142,20 @@ bk_tile_avx512(const int nr, const float *restrict in, size_t ldi, size_t K, con
 
 static void bk_gemm_acc_plain(const float *restrict in, size_t R, size_t ldi, size_t K, const float *restrict w_t,
                               size_t n, double *restrict out, size_t ldo) {
-    BK_GEMM_ACC_BODY(8, BK_NO_TILE)
+    BK_GEMM_ACC_BODY(8, BK_NO_TILE, 0)
 }
 
 #if defined(BK_X86) && defined(__GNUC__)
 __attribute__((target("avx2"))) static void bk_gemm_acc_avx2(const float *restrict in, size_t R, size_t ldi, size_t K,
                                                              const float *restrict w_t, size_t n, double *restrict out,
                                                              size_t ldo) {
-    BK_GEMM_ACC_BODY(8, BK_TILE_AVX2)
+    BK_GEMM_ACC_BODY(8, BK_TILE_AVX2, 0)
 }
 
 __attribute__((target("avx2,avx512f"))) static void bk_gemm_acc_avx512(const float *restrict in, size_t R, size_t ldi,
                                                                        size_t K, const float *restrict w_t, size_t n,
                                                                        double *restrict out, size_t ldo) {
-    BK_GEMM_ACC_BODY(16, BK_TILE_AVX512)
+    BK_GEMM_ACC_BODY(16, BK_TILE_AVX512, 1)
 }
 #endif
 
@@ -177,6 +196,44 @@ static int bk_decoder_valid(const bk_decoder *dec) {
            dec->ln_b && dec->w_h2_t && dec->b_h2;
 }
 
+/* the index of the first sequence before m whose seq features are bit for bit sequence m's, else m */
+static size_t bk_first_equal(const float *z, size_t seq, size_t m) {
+    size_t j;
+    if (seq == 0) return 0; /* no features: every sequence's rows are the same (z may be NULL) */
+    for (j = 0; j < m; ++j)
+        if (memcmp(z + j * seq, z + m * seq, seq * sizeof(float)) == 0) break;
+    return j;
+}
+
+/* The step-invariant part of the input projection of every row, base (M N, d) = b_in + W_z z_r + W_flag flag_r.
+ * A sequence whose features are bit for bit those of an earlier one (the K hypotheses of a window share its
+ * features) copies that sequence's rows: the same inputs give the same bits. The others are computed in runs of
+ * consecutive sequences, one GEMM call per run (each output's sum in input order whatever the rows per call). */
+static void bk_decode_base(const bk_decoder *dec, const float *z, size_t M, size_t N, size_t P, size_t in_dim,
+                           double *base, int p) {
+    const size_t d = dec->d, feat = dec->feat, seq = N * feat;
+    size_t m = 0, m1, r;
+    while (m < M) {
+        for (m1 = m; m1 < M && bk_first_equal(z, seq, m1) == m1; ++m1) {
+        } /* sequences m .. m1 - 1: the run that no earlier sequence equals */
+        if (m1 > m) {
+            for (r = m * N; r < m1 * N; ++r) bk_from_float(dec->b_in, d, base + r * d);
+            bk_gemm_acc(z + m * seq, (m1 - m) * N, feat, feat, dec->w_in_t + (P + dec->time_dim) * d, d,
+                        base + m * N * d, d, p);
+            if (dec->pivot_flag) {
+                const float flag = 1.0f;
+                for (r = m * N; r < m1 * N; r += N)
+                    bk_gemm_acc(&flag, 1, 1, 1, dec->w_in_t + (in_dim - 1) * d, d, base + r * d, d, p);
+            }
+            m = m1;
+            continue;
+        }
+        /* sequence m repeats an earlier one: its rows are that one's */
+        memcpy(base + m * N * d, base + bk_first_equal(z, seq, m) * N * d, N * d * sizeof(double));
+        ++m;
+    }
+}
+
 static int bk_ddim_decode_run(const bk_decoder *dec, const float *z, float *x, size_t M, size_t N, size_t S,
                               const float *temb, const float *coef, const float *clip, float *taps, int path);
 
@@ -215,12 +272,7 @@ static int bk_ddim_decode_run(const bk_decoder *dec, const float *z, float *x, s
     h = mem, u = h + T * d, y = u + T * P, eps = y + 2 * T * hid;
     base = dmem, tpart = base + T * d, acc = tpart + d;
     /* the step-invariant part of the input projection: b_in + W_z z_r + W_flag flag_r */
-    for (r = 0; r < T; ++r) bk_from_float(dec->b_in, d, base + r * d);
-    bk_gemm_acc(z, T, dec->feat, dec->feat, dec->w_in_t + (P + dec->time_dim) * d, d, base, d, p);
-    if (dec->pivot_flag) {
-        const float flag = 1.0f;
-        for (r = 0; r < T; r += N) bk_gemm_acc(&flag, 1, 1, 1, dec->w_in_t + (in_dim - 1) * d, d, base + r * d, d, p);
-    }
+    bk_decode_base(dec, z, M, N, P, in_dim, base, p);
     for (s = 0; s < S && rc == BK_OK; ++s) {
         const float *c = coef + 4 * s;
         /* the time embedding's part (one row for all sequences: every row shares t_s) */
