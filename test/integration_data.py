@@ -53,6 +53,7 @@ def train_tiny_deploy(bag: Path, out: Path) -> Path:
     from biloc_core.cli import main
     from biloc_core.config import RunConfig
     from biloc_core.train import train
+
     from synthetic_drives import tiny_recipe
 
     threads = torch.get_num_threads()
@@ -129,9 +130,10 @@ def write_oxford_sequence(bag: Path, root: Path, sequence: str) -> None:
     """A sim-town drive written in the raw Oxford layout under ``root``: ``<sequence>-radar-oxford-10k/`` with
     ``velodyne_left/<us>.png`` per scan, ``velodyne_left.timestamps`` and ``gps/ins.csv`` (the ground truth at its
     50 Hz, shifted by the UTM offset); the png and csv writers are test_datasets_oxford's (the SDK's formats)."""
+    from test_datasets_oxford import write_ins, write_png, write_timestamps
+
     from biloc_core.bags.poses import read_pose_track
     from biloc_core.bags.reader import iter_clouds, open_bag
-    from test_datasets_oxford import write_ins, write_png, write_timestamps
 
     folder = root / f"{sequence}-radar-oxford-10k"
     (folder / "velodyne_left").mkdir(parents=True)

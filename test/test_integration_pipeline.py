@@ -127,7 +127,9 @@ def test_replay_node_record_score_equals_localize_and_evaluate(ros_prefix, ros_c
         p = msg.pose.pose.position
         np.testing.assert_allclose([p.x, p.y, p.z], est.t, rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(msg.pose.covariance).reshape(6, 6), est.covariance, rtol=1e-12)
-        np.testing.assert_allclose([[h.position.x, h.position.y, h.position.z] for h in arr.poses], est.t_hyp, atol=1e-9)
+        np.testing.assert_allclose(
+            [[h.position.x, h.position.y, h.position.z] for h in arr.poses], est.t_hyp, atol=1e-9
+        )
 
     # biloc score of the recording, biloc localize and biloc evaluate of the drive
     score_out, loc_out = tmp_path / "score", tmp_path / "localize"
