@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from biloc_ros.rawmsg import cloud_cdr  # noqa: F401  (re-exported: the tests' cloud builder)
+
 REPO = Path(__file__).resolve().parents[1]
 PKG = "biloc_ros"
 MATCH_TIMEOUT_S = 20.0  # discovery takes 0.3-3.6 s here; the bound only ends a broken test
@@ -125,19 +127,26 @@ def build_package(work: Path) -> RosPrefix:
 
 SHIPPED_SHM_PROFILE = REPO / "config" / "fastdds_shm.xml"
 _LOOPBACK_ONLY = "<interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>"
+# Reliable writers announce their state every 50 ms instead of Fast DDS's 3 s, so that Publisher.wait_for_all_acked
+# returns as soon as the readers have the data (measured: 3.0 s per call with the default, 0.05 s with this)
+_FAST_HEARTBEAT = (
+    '  <data_writer profile_name="biloc_test_writer" is_default_profile="true"><times><heartbeatPeriod>'
+    "<sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod></times></data_writer>\n"
+)
 
 
 def loopback_shm_profile(work: Path, shipped: Path = SHIPPED_SHM_PROFILE) -> Path:
-    """The shipped large-SHM Fast DDS profile with its UDPv4 transport limited to 127.0.0.1, written to
-    ``work/fastdds_shm_loopback.xml``: the tests' processes use the shipped segment size and never send a packet
-    beyond the loopback interface (the shipped profile keeps UDP on every interface for multi-machine use)."""
+    """The tests' Fast DDS profile, written to ``work/fastdds_shm_loopback.xml``: the shipped large-SHM profile (same
+    segment size) with its UDPv4 transport limited to 127.0.0.1, so the tests' processes never send a packet beyond
+    the loopback interface (the shipped profile keeps UDP on every interface for multi-machine use), and a 50 ms
+    heartbeat for reliable writers (``wait_for_all_acked`` then waits for delivery, not for the next 3 s beat)."""
     text = shipped.read_text()
-    marker = "<type>UDPv4</type>"
-    if text.count(marker) != 1:
-        raise RuntimeError(f"{shipped}: expected exactly one UDPv4 transport descriptor")
+    marker, end = "<type>UDPv4</type>", "</profiles>"
+    if text.count(marker) != 1 or text.count(end) != 1:
+        raise RuntimeError(f"{shipped}: expected exactly one UDPv4 transport descriptor and one </profiles>")
     work.mkdir(parents=True, exist_ok=True)
     out = work / "fastdds_shm_loopback.xml"
-    out.write_text(text.replace(marker, marker + _LOOPBACK_ONLY))
+    out.write_text(text.replace(marker, marker + _LOOPBACK_ONLY).replace(end, _FAST_HEARTBEAT + end))
     return out
 
 
@@ -269,25 +278,6 @@ class Proc:
     def __exit__(self, *_exc: object) -> None:
         if self.popen.poll() is None:
             self.stop()
-
-
-def cloud_cdr(
-    stamp_ns: int,
-    frame_id: str,
-    xyz: Any,
-    intensity: Any = None,
-    ring: Any = None,
-    time_s: Any = None,
-) -> bytes:
-    """A sensor_msgs/PointCloud2 as ROS 2 CDR bytes (what ``publish(bytes)`` sends), in the velodyne driver's
-    layout: xyz (N, 3) metres, intensity / ring / time_s (N,) or None (a None field is left out of the cloud).
-    Built with the core's own encoder (biloc_core.pointcloud.encode_xyzirt, biloc_core.bags.messages)."""
-    from biloc_core.bags.messages import POINTCLOUD2, make_pointcloud2, typestore
-    from biloc_core.pointcloud import encode_xyzirt
-
-    fields, step, data = encode_xyzirt(xyz, intensity, ring, time_s)
-    msg = make_pointcloud2(stamp_ns, frame_id, fields, step, data)
-    return bytes(typestore().serialize_cdr(msg, POINTCLOUD2))
 
 
 def same_payload(received: bytes, sent: bytes) -> bool:
