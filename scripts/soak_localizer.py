@@ -1,7 +1,8 @@
 """Soak benchmark of the installed localizer (issue 20; not a CI test): ``replay --loop --clock`` of a sim-town drive
 into the node (``use_sim_time``) for a fixed wall time at ~1.2x the rate the node sustains, recording from
-/diagnostics the latency p50 / p99 (receive -> publish; the node's rolling window of its last 1000 scans), the drops
-by cause and the age of a scan at processing start, and the node process's RSS from /proc, once a second.
+/diagnostics the latency p50 / p99 (receive -> publish; the node's rolling window of its last 1000 localized scans),
+the drops by cause and the queue wait (receive -> processing start, the maximum since the previous report), and the
+node process's RSS from /proc, once a second (the node's diagnostics period).
 
     nice -n 5 python scripts/soak_localizer.py --minutes 10 --out docs/results/soak --plot docs/soak.png
 
@@ -144,10 +145,11 @@ def plot(result: dict, path: Path) -> None:
     s = result["soak"]["samples"]
     t = [x["t_s"] / 60 for x in s]
     fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
-    ax[0].plot(t, [float(x["latency p50 (ms)"]) for x in s], label="p50")
-    ax[0].plot(t, [float(x["latency p99 (ms)"]) for x in s], label="p99")
-    ax[0].set_ylabel("latency (ms)\nreceive -> publish")
-    ax[0].legend()
+    ax[0].plot(t, [float(x["latency p50 (ms)"]) for x in s], label="latency p50 (receive -> publish)")
+    ax[0].plot(t, [float(x["latency p99 (ms)"]) for x in s], label="latency p99")
+    ax[0].plot(t, [float(x["queue wait max (ms)"]) for x in s], label="queue wait max (per report)", lw=0.7)
+    ax[0].set_ylabel("ms")
+    ax[0].legend(fontsize=8)
     received = [int(x["scans received"]) for x in s]
     ax[1].plot(t, received, label="received", color="k")
     ax[1].plot(t, [int(x["scans localized"]) for x in s], label="localized")

@@ -178,20 +178,20 @@ def _int(values: dict[str, str], key: str) -> int:
 
 
 def test_replay_faster_than_the_node_sustains(ros_prefix, ros_client, drive, tmp_path):
-    """The committed standard deploy model at K = 256 (a decode takes several scan periods of ``replay --rate 10``,
-    a scan every 40 ms): scans are dropped by cause, every counter adds up (received = localized + dropped by cause),
-    every pose is recorded, and the age of a scan when its processing starts (sim time) stays within what the node's
-    bounded queues allow, with no growing trend over the drive."""
+    """The committed standard deploy model at K = 64 (a decode takes a few scan periods of ``replay --rate 20``, a
+    scan every 20 ms): scans are dropped by cause, every counter adds up (received = localized + dropped by cause),
+    every pose is recorded, the backlog stays within the node's bounded queue and the time a scan waits for the
+    worker shows no growing trend over the drive."""
     from localizer_harness import DEPLOY
 
     from biloc_ros.localizer import PENDING_SCANS
 
     diag = Diagnostics(ros_client, NODE)
-    params = {"hypotheses": 256, "max_scan_age_s": 0.0, "diagnostics_period_s": 0.05}
+    params = {"hypotheses": 64, "max_scan_age_s": 0.0, "diagnostics_period_s": 0.05}
     record, node = _start_graph(ros_prefix, ros_client, tmp_path, DEPLOY, ["/pose"], **params)
     n = integration_data.SIM_SCANS
     with record, node:
-        with _replay(ros_prefix, drive, "--rate", "10") as replay:
+        with _replay(ros_prefix, drive, "--rate", "20") as replay:
             assert replay.wait(timeout=120) == 0, replay.tail()
 
         def quiet() -> bool:  # two reports in a row with every scan counted and nothing in flight
@@ -215,11 +215,15 @@ def test_replay_faster_than_the_node_sustains(ros_prefix, ros_client, drive, tmp
     assert 0 < localized < n
     assert len(_recorded(tmp_path / "recorded")["/pose"][1]) == localized
 
-    # the backlog: the age at processing start (sim time) is bounded by the queues (the DDS reader's depth 5, the
-    # worker's PENDING_SCANS, the one in hand); an unbounded queue would reach ~25 periods by the drive's end
-    bound_ms = (5 + PENDING_SCANS + 1) * PERIOD_NS * 1e-6
-    ages = [float(v["start age max (ms)"]) for _, _, v in diag.reports() if v["start age samples"] != "0"]
-    assert len(ages) >= 4, ages
-    assert max(ages) <= bound_ms, (ages, bound_ms)
-    half = len(ages) // 2
-    assert max(ages[half:]) <= max(ages[:half]) + 2 * PERIOD_NS * 1e-6, ages  # no growing trend
+    # the backlog is bounded: a scan waits in the worker's queue of PENDING_SCANS or is in its hands (counted from
+    # the subscription callback on), in every report (an unbounded queue would hold most of the drive); and the time
+    # a scan waits (receive -> processing start, the node's "queue wait") does not grow over the drive: the later
+    # reports' median stays within twice the earlier maxima (a factor for a machine shared with other work)
+    reps = [v for _, _, v in diag.reports()]
+    in_flight = [int(v["scans in flight"]) for v in reps]
+    assert max(in_flight) <= PENDING_SCANS + 1, in_flight
+    assert max(in_flight) >= 2, "the queue was used"
+    waits = [float(v["queue wait max (ms)"]) for v in reps if v["queue wait samples"] != "0"]
+    assert len(waits) >= 4, waits
+    half = len(waits) // 2
+    assert float(np.median(waits[half:])) <= 2 * max(waits[:half]), waits

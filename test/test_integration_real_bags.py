@@ -21,6 +21,7 @@ from biloc_core.inference import Estimate, LocalizerSettings, OnlineLocalizer
 
 NODE = "/biloc_localizer"
 OUSTER_REMAP = ["--remap", "/ouster/points:=/velodyne_points"]
+RATE = 0.2  # the VLP-32C's 10 Hz scans 0.5 s apart: the node answers each before the next (none superseded)
 
 
 def _clouds(bag: Path) -> list[tuple[int, str, object]]:
@@ -30,8 +31,9 @@ def _clouds(bag: Path) -> list[tuple[int, str, object]]:
 
 def _run(ros_prefix, ros_client, bags: list[Path], *node_args: str):
     """The node (use_sim_time, the committed model, ``node_args``) and one ``replay --clock`` of ``bags``; returns
-    (last diagnostics report, poses received, node Proc) once every scan is processed and the node ended on
-    SIGTERM."""
+    (last diagnostics report, poses received, node Proc, scans) once every scan is processed and the node ended on
+    SIGTERM. max_scan_age_s is off: the bags' clocks jump by years between bags (2024 -> 2021 -> 2020 -> 2021), so
+    on a loaded machine a scan still queued at a forward jump would be dropped as stale, nondeterministically."""
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
     n = sum(len(_clouds(b)) for b in bags)
@@ -39,11 +41,12 @@ def _run(ros_prefix, ros_client, bags: list[Path], *node_args: str):
     diag = Diagnostics(ros_client, NODE)
     node = start_localizer(
         ros_prefix, "-p", f"model:={DEPLOY}", "-p", "use_sim_time:=true", "-p", "diagnostics_period_s:=0.1",
-        *node_args,
+        "-p", "max_scan_age_s:=0.0", *node_args,
     )  # fmt: skip
     with node:
         node.wait_for(r"active: localizing clouds on /velodyne_points")
-        cmd = [ros_prefix.executable("replay"), *bags, "--clock", *OUSTER_REMAP, "--wait-for-subscribers", "20"]
+        cmd = [ros_prefix.executable("replay"), *bags, "--clock", *OUSTER_REMAP, "--rate", str(RATE)]
+        cmd += ["--wait-for-subscribers", "20"]
         with Proc(cmd, ros_prefix.env) as replay:
             assert replay.wait(timeout=120) == 0, replay.tail()
         report = diag.wait(
@@ -62,8 +65,9 @@ def test_every_real_bag_against_the_hdl32e_model_is_one_sensor_mismatch(ros_pref
     (level, message, values), poses, node, n = _run(ros_prefix, ros_client, real_bags)
     assert n == 8
     assert level == 2 and message.startswith("sensor mismatch"), (level, message)
-    assert values["dropped sensor_mismatch"] == values["scans received"] == str(n), values
-    assert values["scans localized"] == "0" and poses == []
+    drops = {k: v for k, v in values.items() if k.startswith("dropped") and v != "0"}
+    assert values["dropped sensor_mismatch"] == values["scans received"] == str(n), drops
+    assert values["scans localized"] == "0" and poses == [] and values["dropped overload"] == "0"
     assert node.output.count("the clouds do not fit the model's sensor") == 1
 
 
