@@ -8,9 +8,10 @@ node process's RSS from /proc, once a second (the node's diagnostics period).
 
 Steps: colcon-build the package into a temporary prefix and start the executables as ``ros2 run`` resolves them
 (test/ros_harness.py, the tests' harness); generate sim-town ``tiny``'s test_00 at sweep_stride 4 (0.4 s, the model's
-scan period); calibrate: one pass at rate 1 gives the node's latency p50, and the rate it sustains is taken as
-1 / p50 scans per second; soak at ``--factor`` (1.2) times that; write ``soak.json`` (every sample, the settings, the
-CPU) and the plot. The model defaults to the committed standard deploy model at K = 8.
+scan period); calibrate: one pass at rate 2 (a scan every 0.2 s) gives the node's latency p50, and the rate it
+sustains is taken as 1 / p50 scans per second; soak at ``--factor`` (1.2) times that; write ``soak.json`` (every
+sample, the settings, the CPU) and the plot. The model defaults to the committed standard deploy model at K = 64:
+at K = 8 the node (~8 ms per tiny-preset scan here) outpaces what ``replay`` delivers (~56 clouds/s in a trial).
 """
 
 from __future__ import annotations
@@ -84,12 +85,13 @@ def replay(prefix, bag: Path, *args: str):
     return Proc([*cmd, *args], prefix.env)
 
 
-def calibrate(prefix, client, bag: Path, model: Path, k: int) -> dict:
-    """One pass at rate 1 (a scan every 0.4 s, which the node keeps up with): its latency p50 and p99."""
+def calibrate(prefix, client, bag: Path, model: Path, k: int, rate: float) -> dict:
+    """One pass at ``rate`` (slow enough that nothing queues, fast enough to keep the caches warm): the node's
+    latency p50 and p99."""
     reports = Reports(client)
     node = start_node(prefix, model, k)
     try:
-        with replay(prefix, bag) as rp:
+        with replay(prefix, bag, "--rate", f"{rate:g}") as rp:
             client.spin_until(lambda: rp.popen.poll() is not None, timeout=600, what="the calibration pass")
         client.spin_until(
             lambda: reports.values and reports.values[-1]["scans in flight"] == "0", timeout=60, what="settled"
@@ -174,7 +176,8 @@ def main() -> int:
     p.add_argument("--minutes", type=float, default=10.0)
     p.add_argument("--factor", type=float, default=1.2, help="soak rate / the rate the node sustains")
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL)
-    p.add_argument("-k", type=int, default=8, help="hypotheses")
+    p.add_argument("-k", type=int, default=64, help="hypotheses (default 64: at K = 8 the node outpaces replay here)")
+    p.add_argument("--calibration-rate", type=float, default=2.0, help="replay rate of the calibration pass")
     p.add_argument("--scans", type=int, default=60, help="scans of the sim-town drive (one loop)")
     p.add_argument("--out", type=Path, required=True, help="folder for soak.json")
     p.add_argument("--plot", type=Path, required=True, help="PNG to write")
@@ -194,7 +197,7 @@ def main() -> int:
     bag = work / "sim" / "test_00"
     client = RosClient("biloc_soak")
     try:
-        cal = calibrate(prefix, client, bag, args.model, args.k)
+        cal = calibrate(prefix, client, bag, args.model, args.k, args.calibration_rate)
         sustained = 1000.0 / cal["latency_p50_ms"]  # scans/s
         rate = args.factor * sustained * PERIOD_S
         print(f"calibration: {cal}; sustained ~{sustained:.2f} scans/s; soak at rate {rate:.3f}", flush=True)
@@ -208,7 +211,7 @@ def main() -> int:
         "model": str(args.model.relative_to(REPO) if args.model.is_relative_to(REPO) else args.model),
         "k": args.k,
         "drive": f"sim-town tiny test_00, sweep_stride 4, {args.scans} scans per loop",
-        "calibration": cal,
+        "calibration": {"rate": args.calibration_rate, **cal},
         "sustained_scans_per_s": sustained,
         "rate": rate,
         "scans_per_s": rate / PERIOD_S,
