@@ -18,6 +18,7 @@ from localizer_harness import (
     bad_clouds,
     call,
     change_state,
+    end_stamped,
     get_state,
     make_drive,
     params_file,
@@ -27,7 +28,7 @@ from localizer_harness import (
     start_localizer,
 )
 
-from biloc_core.inference import Estimate, LocalizerSettings, OnlineLocalizer
+from biloc_core.inference import FLOOR_M2, Estimate, LocalizerSettings, OnlineLocalizer
 from biloc_ros.cloud_input import decode_points, read_header
 
 N_GOOD = 14
@@ -160,10 +161,16 @@ def test_poses_equal_the_pipeline_and_bad_input_is_dropped_and_counted(ros_prefi
         assert cause in out, cause
 
 
-def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags):
+def _first_point_time(raw: bytes) -> float:
+    h = read_header(raw)
+    return float(decode_points(h, 10**7).time.min())
+
+
+def test_lifecycle_real_bags_sensor_check_and_stamp_convention(ros_prefix, ros_client, real_bags, drive):
     """autostart false: a model that does not load fails configure; then each real bag with its expected status:
     the model's HDL-32E against a VLP-32C and three Ouster sensors is a sensor mismatch (one ERROR), and with the
-    sensor's own preset the scans are localized (the Ouster topic remapped)."""
+    sensor's own preset the scans are localized (the Ouster topic remapped); sweep-end stamps are moved to the
+    model's sweep-start convention."""
     from rosbags.highlevel import AnyReader
 
     PointCloud2, PoseCov, _ = _msgs()
@@ -233,6 +240,39 @@ def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags)
             assert values["ring mapping"] == sensor and values["model sensor"] == "hdl32e"
         assert "maps rings to rows instead of the model's 'hdl32e'" in proc.output
 
+        # the stamp convention: sweep-END-stamped clouds (velodyne driver style) for a model trained on sweep-start
+        # stamps: each pose is stamped at its sweep's start (header stamp + the first point's time)
+        assert change_state(ros_client, node, "deactivate") and change_state(ros_client, node, "cleanup")
+        assert all(set_parameters(ros_client, node, {"sensor": ""}))
+        assert change_state(ros_client, node, "configure") and change_state(ros_client, node, "activate")
+        before, t0 = len(poses), time.time_ns()
+        starts = [t0 + k * PERIOD_NS for k in range(3)]
+        for k, st in enumerate(starts):
+            raw, end_ns = end_stamped(drive.clouds[k], st)
+            assert end_ns > st + 50_000_000  # a sweep of ~0.1 s
+            pub.publish(raw)
+            ros_client.spin_until(lambda k=k: len(poses) > before + k, what=f"end-stamped pose {k}")
+        # the sweep's start: the original stamp plus its first point's time (float32 times: ~10 ns resolution)
+        want = [st + round(_first_point_time(drive.clouds[k]) * 1e9) for k, st in enumerate(starts)]
+        got = [pose_stamp_ns(m) for _, m in poses[before:]]
+        assert all(abs(g - w) <= 100 for g, w in zip(got, want, strict=True)), (got, want)
+        proc.wait_for(r"the clouds are stamped at the sweep end .* the model was trained on sweep-start stamps")
+
+        # ambiguity: with a 0 m threshold every K = 8 estimate is ambiguous: published with its (large) covariance,
+        # status WARN
+        assert change_state(ros_client, node, "deactivate") and change_state(ros_client, node, "cleanup")
+        assert all(set_parameters(ros_client, node, {"ambiguity_threshold_m": 0.0}))
+        assert change_state(ros_client, node, "configure") and change_state(ros_client, node, "activate")
+        before, mark = len(poses), diag.mark()
+        pub.publish(restamp(drive.clouds[0], time.time_ns()))
+        ros_client.spin_until(lambda: len(poses) > before, what="the ambiguous pose")
+        level, message, values = diag.wait(lambda lv, m, v: v.get("scans localized") == "1", since=mark)
+        spread = float(values["hypothesis spread (m)"])
+        assert level == 1 and message.startswith(f"ambiguous: hypotheses spread {spread:.2f} m"), message
+        assert values["ambiguous estimates"] == "1" and spread > 0
+        cov = np.asarray(poses[-1][1].pose.covariance).reshape(6, 6)
+        assert cov[0, 0] + cov[1, 1] + cov[2, 2] == pytest.approx(spread**2 * 8 / 7 + 3 * FLOOR_M2, rel=1e-2)
+
         # inactive: clouds are counted, not localized
         assert change_state(ros_client, node, "deactivate")
         before = len(poses)
@@ -240,4 +280,14 @@ def test_lifecycle_real_bags_and_sensor_check(ros_prefix, ros_client, real_bags)
         level, message, values = diag.wait(lambda lv, m, v: v.get("dropped inactive") == "1", what="inactive drop")
         assert level == 1 and "inactive" in message and len(poses) == before
         assert proc.stop(signal.SIGTERM) == 0, proc.tail()
+    assert "Traceback" not in proc.output
+
+
+def test_a_model_that_does_not_load_ends_the_node_with_exit_2(ros_prefix, tmp_path):
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\0" * 64)
+    proc = start_localizer(ros_prefix, "-p", f"model:={junk}")
+    with proc:
+        assert proc.wait(timeout=120) == 2
+    assert f"localizer: error: configure failed: {str(junk)!r} is not a readable safetensors file" in proc.output
     assert "Traceback" not in proc.output
