@@ -178,13 +178,15 @@ def main() -> int:
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     p.add_argument("-k", type=int, default=64, help="hypotheses (default 64: at K = 8 the node outpaces replay here)")
     p.add_argument("--calibration-rate", type=float, default=2.0, help="replay rate of the calibration pass")
-    p.add_argument("--scans", type=int, default=60, help="scans of the sim-town drive (one loop)")
+    p.add_argument("--scans", type=int, default=60, help="at most this many scans of the drive (one loop)")
     p.add_argument("--out", type=Path, required=True, help="folder for soak.json")
     p.add_argument("--plot", type=Path, required=True, help="PNG to write")
     args = p.parse_args()
 
     from ros_harness import RosClient, build_package, configure_dds_env, loopback_shm_profile
 
+    from biloc_core.bags.messages import POINTCLOUD2
+    from biloc_core.bags.reader import iter_messages, open_bag
     from biloc_core.sim.generate import generate
     from biloc_core.sim.presets import get_sim_preset
 
@@ -195,6 +197,8 @@ def main() -> int:
     preset = dataclasses.replace(get_sim_preset("tiny"), sweep_stride=4)
     generate(preset, work / "sim", drives=["test_00"], max_scans=args.scans)
     bag = work / "sim" / "test_00"
+    with open_bag(bag) as reader:
+        n_scans = sum(1 for _ in iter_messages(reader, "/velodyne_points", (POINTCLOUD2,)))
     client = RosClient("biloc_soak")
     try:
         cal = calibrate(prefix, client, bag, args.model, args.k, args.calibration_rate)
@@ -210,7 +214,7 @@ def main() -> int:
         "kernel_path": res["final"].get("kernel path", ""),
         "model": str(args.model.relative_to(REPO) if args.model.is_relative_to(REPO) else args.model),
         "k": args.k,
-        "drive": f"sim-town tiny test_00, sweep_stride 4, {args.scans} scans per loop",
+        "drive": f"sim-town tiny test_00, sweep_stride 4, {n_scans} scans per loop (--scans {args.scans})",
         "calibration": {"rate": args.calibration_rate, **cal},
         "sustained_scans_per_s": sustained,
         "rate": rate,
