@@ -35,7 +35,7 @@ static int failures = 0, checks = 0;
     } while (0)
 
 static int test_gemm(int path, int threads, int use_and, int planes) {
-    const size_t M = rnd_in(1, 23), N = rnd_in(1, 45), K = rnd_in(1, 300);
+    const size_t M = rnd_in(1, 41), N = rnd_in(1, 45), K = rnd_in(1, 300);
     const size_t kw = bk_words(K), lda = kw + (rnd() & 1);
     float *x = malloc(sizeof(float) * planes * M * K), *w = malloc(sizeof(float) * N * K);
     float *scale = malloc(sizeof(float) * N), *bias = malloc(sizeof(float) * N), *fo = malloc(sizeof(float) * M * N);
@@ -568,8 +568,9 @@ static void test_msmha(int path) {
 
 static void test_transformer(int path) {
     enum { NL = 2 };
-    const size_t heads = rnd_in(1, 4), dh = rnd_in(3, 40), d = heads * dh, F = d * rnd_in(1, 3);
-    const size_t B = rnd_in(1, 3), L = rnd_in(1, 6), T = B * L;
+    static const size_t ratios[5] = {1, 2, 3, 4, 8}; /* MLP width / d: the pooled ratios 2, 4, 8 have own loops */
+    const size_t heads = rnd_in(1, 4), dh = rnd_in(3, 70), d = heads * dh, F = d * ratios[rnd() % 5];
+    const size_t B = rnd_in(1, 3), L = rnd_in(1, 12), T = B * L;
     const int two_bit = (int)(rnd() & 1), with_ls = (int)(rnd() & 1);
     bk_tlayer layers[NL];
     tl_lin lins[NL][6];
@@ -863,7 +864,7 @@ static void test_decode(int path) {
     enum { NL = 2 };
     const size_t heads = rnd_in(1, 3), dh = rnd_in(3, 16), d = heads * dh, F = d * rnd_in(1, 2);
     const size_t M = rnd_in(1, 4), N = rnd_in(1, 4), T = M * N, S = rnd_in(1, 4), nf = rnd_in(0, 4);
-    const size_t td = rnd_in(0, 9), feat = rnd_in(0, 20), hid = rnd_in(2, 17);
+    const size_t td = rnd_in(0, 9), feat = rnd_in(0, 20), hid = rnd_in(2, 40);
     static int calls = 0;
     const int pivot = (int)(rnd() & 1), predict_x0 = calls++ & 1; /* both outputs on every path */
     const size_t P = 6 * (2 * nf + 1), in_dim = P + td + feat + (size_t)pivot;
@@ -986,7 +987,7 @@ int main(void) {
         for (trial = 0; trial < 25; ++trial) test_conv(path, trial % 5 == 4 ? 2 : 1);
         test_stream(path);
         for (trial = 0; trial < 12; ++trial) test_transformer(path), test_msmha(path), test_msgdc(path);
-        for (trial = 0; trial < 12; ++trial) test_decode(path);
+        for (trial = 0; trial < 24; ++trial) test_decode(path);
         printf("path %-6s checked\n", bk_path_name(path));
     }
     CHECK(bk_resolve_path(99) == BK_ERR_ARG, "bad path id accepted");
