@@ -75,19 +75,22 @@ def test_node_pose_equals_the_float64_pipeline_at_utm_scale(
         cmd = [ros_prefix.executable("replay"), bag, "--clock", "--topics", "/velodyne_points"]
         with Proc([*cmd, "--wait-for-subscribers", "20"], ros_prefix.env) as replay:
             assert replay.wait(timeout=120) == 0, replay.tail()
-        diag.wait(
+        _, _, values = diag.wait(
             lambda lv, m, v: v.get("scans received") == str(len(clouds)) and v.get("scans in flight") == "0",
             timeout=60,
             what="every scan processed",
         )
-        ros_client.spin_until(lambda: len(poses) == len(clouds), what="a pose per scan")
+        ros_client.spin_until(lambda: len(poses) == int(values["scans localized"]), what="every pose published")
         assert node.stop(signal.SIGINT) == 0, node.tail()
     assert "Traceback" not in node.output + replay.output
 
+    # a scan the worker only encoded (superseded by a newer one on a loaded machine) changes no later estimate
+    assert int(values["scans localized"]) + int(values["dropped superseded"]) == len(clouds), values
+    assert len(poses) >= len(clouds) // 2
     ref = OnlineLocalizer.from_file(model, LocalizerSettings(hypotheses=K))
-    expected = [ref.push(cloud, stamp) for stamp, _, cloud in clouds]
-    assert all(isinstance(e, Estimate) for e in expected)
-    assert [pose_stamp_ns(m) for _, m in poses] == [e.stamp_ns for e in expected]
+    by_stamp = {stamp: ref.push(cloud, stamp) for stamp, _, cloud in clouds}
+    assert all(isinstance(e, Estimate) for e in by_stamp.values())
+    expected = [by_stamp[pose_stamp_ns(m)] for _, m in poses]
     got = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for _, m in poses])
     want = np.stack([e.t for e in expected])
     assert (want[:, 1] > 5.7e6).all(), "the model's poses are at the UTM offset"

@@ -30,6 +30,7 @@ from biloc_core.inference import Estimate, LocalizerSettings, OnlineLocalizer
 
 K, SEED = 4, 5  # not the defaults (8, 0): the parameters must reach the node
 PERIOD_NS = integration_data.SIM_STRIDE * 100_000_000
+PACED_RATE = 0.5  # a scan every 0.8 s: the node answers each before the next even on a loaded machine
 NODE = "/biloc_localizer"
 # online vs biloc evaluate: test_cli_localize.py's 1e-3 m plus a relative term, and 0.1 deg. evaluate decodes windows
 # in batches, and with this one-epoch real-valued model (poses ~100 m off) the batch-dependent float32 rounding is
@@ -82,9 +83,9 @@ def _start_graph(ros_prefix, ros_client, tmp_path: Path, model: Path, topics: li
     return record, node
 
 
-def _replay(ros_prefix, drive: Path, *args: str) -> Proc:
-    cmd = [ros_prefix.executable("replay"), drive, "--clock", "--topics", "/velodyne_points"]
-    return Proc([*cmd, "--wait-for-subscribers", "20", *args], ros_prefix.env)
+def _replay(ros_prefix, drive: Path, rate: float) -> Proc:
+    cmd = [ros_prefix.executable("replay"), drive, "--clock", "--topics", "/velodyne_points", "--rate", str(rate)]
+    return Proc([*cmd, "--wait-for-subscribers", "20"], ros_prefix.env)
 
 
 def test_replay_node_record_score_equals_localize_and_evaluate(ros_prefix, ros_client, drive, model, tmp_path):
@@ -96,7 +97,7 @@ def test_replay_node_record_score_equals_localize_and_evaluate(ros_prefix, ros_c
     diag = Diagnostics(ros_client, NODE)
     record, node = _start_graph(ros_prefix, ros_client, tmp_path, model, ["/pose", "/pose_hypotheses"])
     with record, node:
-        replay = _replay(ros_prefix, drive)
+        replay = _replay(ros_prefix, drive, PACED_RATE)
         with replay:
             assert replay.wait(timeout=120) == 0, replay.tail()
         _, _, values = diag.wait(
@@ -191,28 +192,31 @@ def test_replay_faster_than_the_node_sustains(ros_prefix, ros_client, drive, tmp
     record, node = _start_graph(ros_prefix, ros_client, tmp_path, DEPLOY, ["/pose"], **params)
     n = integration_data.SIM_SCANS
     with record, node:
-        with _replay(ros_prefix, drive, "--rate", "20") as replay:
+        with _replay(ros_prefix, drive, 20) as replay:
             assert replay.wait(timeout=120) == 0, replay.tail()
 
-        def quiet() -> bool:  # two reports in a row with every scan counted and nothing in flight
+        def quiet() -> bool:  # two reports in a row with the same count and nothing in flight (the replay is done)
             reps = diag.reports()
-            return len(reps) >= 2 and all(
-                v["scans received"] == str(n) and v["scans in flight"] == "0" for _, _, v in reps[-2:]
+            return (
+                len(reps) >= 2
+                and reps[-1][2]["scans received"] == reps[-2][2]["scans received"] != "0"
+                and all(v["scans in flight"] == "0" for _, _, v in reps[-2:])
             )
 
-        ros_client.spin_until(quiet, timeout=120, what="the node done with every scan")
+        ros_client.spin_until(quiet, timeout=120, what="the node done with every scan received")
         _, _, values = diag.reports()[-1]
         assert node.stop(signal.SIGINT) == 0, node.tail()
         assert record.stop(signal.SIGINT) == 0, record.tail()
     for proc in (node, record, replay):
         assert "Traceback" not in proc.output, proc.tail()
 
-    localized = _int(values, "scans localized")
+    received, localized = _int(values, "scans received"), _int(values, "scans localized")
     causes = {k[len("dropped ") :]: int(v) for k, v in values.items() if k.startswith("dropped ")}
-    assert n == localized + _int(values, "scans dropped") == localized + sum(causes.values()), values
+    assert n // 2 < received <= n, values  # the DDS reader (KEEP_LAST 5) may drop some before the node sees them
+    assert received == localized + _int(values, "scans dropped") == localized + sum(causes.values()), values
     assert causes["superseded"] + causes["overload"] > 0, "the replay did not outrun the node"
     assert {k for k, v in causes.items() if v} <= {"superseded", "overload", "window_incomplete"}, causes
-    assert 0 < localized < n
+    assert 0 < localized < received
     assert len(_recorded(tmp_path / "recorded")["/pose"][1]) == localized
 
     # the backlog is bounded: a scan waits in the worker's queue of PENDING_SCANS or is in its hands (counted from
