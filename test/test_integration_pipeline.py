@@ -195,12 +195,14 @@ def test_replay_faster_than_the_node_sustains(ros_prefix, ros_client, drive, tmp
         with _replay(ros_prefix, drive, 20) as replay:
             assert replay.wait(timeout=120) == 0, replay.tail()
 
-        def quiet() -> bool:  # two reports in a row with the same count and nothing in flight (the replay is done)
-            reps = diag.reports()
+        def quiet() -> bool:
+            """1 s of reports (20) with the same count and nothing in flight: the replay is done and the node has
+            taken every cloud the DDS reader still held (a shorter quiet once missed one taken late)."""
+            reps = [v for _, _, v in diag.reports()[-20:]]
             return (
-                len(reps) >= 2
-                and reps[-1][2]["scans received"] == reps[-2][2]["scans received"] != "0"
-                and all(v["scans in flight"] == "0" for _, _, v in reps[-2:])
+                len(reps) == 20
+                and len({v["scans received"] for v in reps}) == 1
+                and all(v["scans in flight"] == "0" for v in reps)
             )
 
         ros_client.spin_until(quiet, timeout=120, what="the node done with every scan received")
