@@ -6,6 +6,8 @@
 #                       venv then sees it through --system-site-packages); the build wheels for the tests' tf2_msgs
 #                       stand-in (requirements-tf-build.txt) only where rclpy comes from those wheels and tf2_msgs does
 #                       not import
+#   make demo         - the same set-up, then the installed localizer with the default model on the sim-town demo
+#                       drive: results/demo/ (report.md, summary.json, plots; scripts/demo.py)
 #   make lint         - ruff
 #   make cross-tools  - Debian's aarch64 cross compiler and qemu-user for the kernels' aarch64 C tests (root; CI)
 #   make ctest[-aarch64] - the kernels' own C test program (native / aarch64 under qemu-user)
@@ -16,7 +18,7 @@ STAMP := $(VENV)/.biloc-installed
 NATIVE := $(VENV)/.biloc-native
 NATIVE_SRC := biloc_core/_projection.c biloc_core/binary/_attnquant.c $(wildcard biloc_core/kernels/*.c biloc_core/kernels/csrc/*.c biloc_core/kernels/csrc/*.h)
 
-.PHONY: venv test test-fast lint clean ctest ctest-aarch64 cross-tools
+.PHONY: venv test test-fast demo lint clean ctest ctest-aarch64 cross-tools
 
 venv: $(NATIVE)
 
@@ -56,6 +58,9 @@ test: $(NATIVE)
 test-fast: $(NATIVE)
 	$(PY) -m pytest -q -m "not slow"
 
+demo: $(NATIVE)
+	$(PY) scripts/demo.py $(DEMO_ARGS)
+
 # C tests of the kernel core (native paths; aarch64 cross-build under qemu-user)
 ctest:
 	$(MAKE) -C biloc_core/kernels/csrc test
@@ -71,4 +76,4 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check biloc_core biloc_ros test
 
 clean:
-	rm -rf $(VENV) build install log *.egg-info
+	rm -rf $(VENV) build install log *.egg-info results/demo
