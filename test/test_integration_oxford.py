@@ -72,6 +72,7 @@ def test_node_pose_equals_the_float64_pipeline_at_utm_scale(
     )  # fmt: skip
     with node:
         node.wait_for(r"active: localizing clouds on /velodyne_points")
+        ros_client.wait_for_publishers("/pose")  # our /pose subscription knows the node's before a pose goes out
         cmd = [ros_prefix.executable("replay"), bag, "--clock", "--topics", "/velodyne_points"]
         with Proc([*cmd, "--wait-for-subscribers", "20"], ros_prefix.env) as replay:
             assert replay.wait(timeout=120) == 0, replay.tail()

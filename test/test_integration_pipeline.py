@@ -202,6 +202,7 @@ def test_replay_faster_than_the_node_sustains(ros_prefix, ros_client, drive, tmp
             return (
                 len(reps) == 20
                 and len({v["scans received"] for v in reps}) == 1
+                and reps[-1]["scans received"] != "0"  # reports queued before the replay are drained first
                 and all(v["scans in flight"] == "0" for v in reps)
             )
 

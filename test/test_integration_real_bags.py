@@ -45,6 +45,7 @@ def _run(ros_prefix, ros_client, bags: list[Path], *node_args: str):
     )  # fmt: skip
     with node:
         node.wait_for(r"active: localizing clouds on /velodyne_points")
+        ros_client.wait_for_publishers("/pose")  # our /pose subscription knows the node's before a pose goes out
         cmd = [ros_prefix.executable("replay"), *bags, "--clock", *OUSTER_REMAP, "--rate", str(RATE)]
         cmd += ["--wait-for-subscribers", "20"]
         with Proc(cmd, ros_prefix.env) as replay:
