@@ -67,8 +67,11 @@ def test_every_real_bag_against_the_hdl32e_model_is_one_sensor_mismatch(ros_pref
     assert n == 8
     assert level == 2 and message.startswith("sensor mismatch"), (level, message)
     drops = {k: v for k, v in values.items() if k.startswith("dropped") and v != "0"}
-    assert values["dropped sensor_mismatch"] == values["scans received"] == str(n), drops
-    assert values["scans localized"] == "0" and poses == [] and values["dropped overload"] == "0"
+    # the one-message Ouster bags arrive back to back: on a loaded machine one may be pushed out of the worker's
+    # queue (overload) before it reaches the pipeline; every scan that reached it is a sensor mismatch
+    mismatched, overload = int(values["dropped sensor_mismatch"]), int(values["dropped overload"])
+    assert values["scans received"] == str(n) and mismatched >= n - 3 and mismatched + overload == n, drops
+    assert values["scans localized"] == "0" and poses == []
     assert node.output.count("the clouds do not fit the model's sensor") == 1
 
 

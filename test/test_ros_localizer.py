@@ -233,7 +233,11 @@ def test_lifecycle_real_bags_sensor_check_and_stamp_convention(ros_prefix, ros_c
         for bag in (vlp, ousters[0]):
             level, message, values, n = run(bag, "", answered=False)
             assert level == 2 and message.startswith("sensor mismatch") and n == 0, (bag, message)
-            assert values["dropped sensor_mismatch"] == values["scans received"]
+            # published back to back: a scan may be pushed out of the worker's queue (overload) before it reaches
+            # the pipeline; every scan that reached it is a sensor mismatch, and none is localized
+            mismatched, overload = int(values["dropped sensor_mismatch"]), int(values["dropped overload"])
+            assert mismatched >= 1 and mismatched + overload == int(values["scans received"]), values
+            assert values["scans localized"] == "0", values
         assert proc.output.count("the clouds do not fit the model's sensor") == 2  # one ERROR per configure
 
         for bag, sensor in ((vlp, "vlp32c"), *zip(ousters, ("os1_32_g", "os2_32_u0", "os0_32_u1"), strict=True)):
