@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import os
-import platform
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ import numpy as np
 from biloc_core.errors import BagError, TopicError
 from biloc_core.evaluate import Predictions, write_json
 from biloc_core.geometry import pose_errors
+from biloc_core.platform_info import cpu_name
 
 #: frames passed by at least this many training drives are "covered" (issue 21)
 COVERED_PASSES = 4
@@ -227,18 +227,6 @@ def trajectory_plot(
 
 
 # --- results/demo -------------------------------------------------------------------------------------------------
-
-
-def cpu_name() -> str:
-    """The CPU's model name (lscpu's "Model name", from /proc/cpuinfo), else platform.processor()."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def demo_summary(score_dir: str | os.PathLike, recording: str | os.PathLike, model: str) -> dict[str, Any]:

@@ -27,7 +27,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -37,18 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
+from biloc_core.platform_info import cpu_name
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))
 SHIPPED = REPO / "docs/results/standard/models/biloc_s0.deploy.safetensors"
 PACE_S = 0.05  # paced runs: a scan goes out at least this long after the previous one and after its pose
-
-
-def cpu_name() -> str:
-    out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    for line in out.splitlines():
-        if line.startswith("Model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def paper_scale_model(path: Path) -> Path:

@@ -20,27 +20,19 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import signal
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from biloc_core.platform_info import cpu_name
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))  # the tests' ROS harness: the same build and process handling
 DEFAULT_MODEL = REPO / "docs/results/standard/models/biloc_s0.deploy.safetensors"
 NODE = "/biloc_localizer"
 PERIOD_S = 0.4
-
-
-def cpu_name() -> str:
-    out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    for line in out.splitlines():
-        if line.startswith("Model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def rss_mb(pid: int) -> float:

@@ -26,6 +26,7 @@ import torch
 from biloc_core import kernels
 from biloc_core.data.cache import CacheSettings, FrameCache, build_cache
 from biloc_core.inference import load_localizer
+from biloc_core.platform_info import cpu_name as cpu_model
 from biloc_core.sim.generate import generate
 from biloc_core.sim.presets import get_sim_preset
 
@@ -36,13 +37,6 @@ FEATURE_BOUND = 1e-5  # max |feature difference| (features are O(1)) on another 
 ROW_BOUND = 1e-4  # a hypothesis (normalised pose) within this is unchanged
 FLIP_SHARE = 0.1  # share of hypotheses allowed to move beyond ROW_BOUND on another CPU (sign flips)
 FLIP_BOUND = 0.5  # no hypothesis moves further (normalised units; the poses span about +-1.7)
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return ""
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 from pathlib import Path
 
 import numpy as np
@@ -23,13 +22,7 @@ from biloc_core.bags.reader import default_cloud_topic, iter_clouds, open_bag
 from biloc_core.geometry import pose_errors
 from biloc_core.inference import Estimate, LocalizerSettings, OnlineLocalizer, load_localizer
 from biloc_core.inference.loader import kernel_path
-
-
-def _cpu() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
+from biloc_core.platform_info import cpu_name as _cpu
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:

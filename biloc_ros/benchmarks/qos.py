@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from biloc_core.platform_info import cpu_name
+
 MARK_BEGIN = "<!-- biloc_ros.benchmarks.qos: begin -->"
 MARK_END = "<!-- biloc_ros.benchmarks.qos: end -->"
 TOPIC = "/bench_points"
@@ -216,17 +218,6 @@ def measure(case: Case, messages: int, hz: float, domain: int, profile: Path) ->
                 p.kill()
                 p.wait()
     return {"sent": messages, "received": result["received"], "latency_ms": result["latency_ms"], "bytes": size}
-
-
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=30).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _versions() -> str:

@@ -13,7 +13,6 @@ for the whole drive) and the CPU that produced them (bit-identity is only expect
 
 from __future__ import annotations
 
-import platform
 import subprocess
 import sys
 import tempfile
@@ -22,16 +21,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from biloc_core.platform_info import cpu_name as cpu_model
+
 REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "docs/results/standard/models/biloc_s0.deploy.safetensors"
 OUT = REPO / "test/data/seam_golden.npz"
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def main() -> None:
